@@ -1,0 +1,48 @@
+# Tank MPC stack - developer / CI entry points.
+#   make setup   create $(VENV) and install pinned deps + the 4 packages (editable)
+#   make test    run the pytest suite (exit code 5 "no tests collected" is a failure)
+#   make run     run the paper scenario (writes results/); extra args: make run ARGS="..."
+#   make colcon  colcon build of the 4 ament_python packages into build/ and install/
+#   make bench   run the benchmark (bench/)
+#   make clean   remove build/ install/ log/ results/
+
+VENV ?= .venv
+PY = $(VENV)/bin/python
+PIP = $(PY) -m pip
+ARGS ?=
+PYTEST_ARGS ?=
+
+PACKAGES = tank_plant tank_estimator tank_mpc tank_bringup_scripts
+SETUP_PYS = $(addsuffix /setup.py,$(PACKAGES))
+STAMP = $(VENV)/.installed
+
+.PHONY: setup run test colcon bench clean
+
+$(STAMP): requirements.txt constraints.txt $(SETUP_PYS)
+	@if [ ! -x "$(PY)" ]; then \
+		if command -v python3.11 >/dev/null 2>&1; then python3.11 -m venv "$(VENV)"; \
+		else python3 -m venv "$(VENV)"; fi; \
+	fi
+	$(PIP) install --upgrade pip
+	$(PIP) install -r requirements.txt -c constraints.txt
+	$(PIP) install --no-deps --no-build-isolation --config-settings editable_mode=compat $(addprefix -e ./,$(PACKAGES))
+	touch $@
+
+setup: $(STAMP)
+
+run: setup
+	$(PY) -m tank_bringup_scripts.main_job $(ARGS)
+
+test: setup
+	@rc=0; $(PY) -m pytest -q tests $(PYTEST_ARGS) || rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "ERROR: pytest collected no tests" >&2; exit 1; fi; \
+	exit $$rc
+
+colcon: setup
+	$(VENV)/bin/colcon build --base-paths $(PACKAGES) --build-base build --install-base install
+
+bench: setup
+	$(PY) -m bench.run $(ARGS)
+
+clean:
+	rm -rf build/ install/ log/ results/

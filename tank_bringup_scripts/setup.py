@@ -1,0 +1,31 @@
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'tank_bringup_scripts'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*.yaml')),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='Tank MPC maintainers',
+    maintainer_email='maintainers@example.org',
+    description='Scenario runner, reference publisher, recorder and report scripts for the tank MPC stack.',
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            'simulate = tank_bringup_scripts.simulate:main',
+            'run = tank_bringup_scripts.run:main',
+            'report = tank_bringup_scripts.report:main',
+            'reference_publisher = tank_bringup_scripts.reference_publisher:main',
+            'recorder = tank_bringup_scripts.recorder:main',
+        ],
+    },
+)
