@@ -1,0 +1,1 @@
+"""Conical liquid storage tank: the physical model and its simulator (no rclpy)."""

@@ -1,0 +1,156 @@
+"""Accurate simulator of the conical tank with its physical limits.
+
+The level follows the continuous ODE of :func:`tank_plant.model.level_rate`,
+integrated with an adaptive Runge-Kutta method (DOP853, rtol 1e-10 by default),
+never with the Euler formula of the design model. Physical limits:
+
+* empty tank (h = 0): no outflow; the level stays 0 while the net inflow
+  q_in + d is not positive;
+* overflow (h = h_max): the excess spills; the level stays h_max while
+  q_in + d >= k_v*sqrt(h_max).
+
+An optional unmeasured inlet-flow disturbance ``d(t)`` [m^3/s] (constant or a
+function of time) adds to the inflow, and optional Gaussian measurement noise
+with standard deviation ``noise_std`` [m] (seeded) is added to the measured level,
+which a level sensor reports within its range [0, h_max].
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from tank_plant.model import TankParameters, level_rate
+
+Disturbance = float | Callable[[float], float]
+
+
+@dataclass(frozen=True)
+class IntegratorSettings:
+    rtol: float = 1e-10
+    atol: float = 1e-12
+    method: str = "DOP853"
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.rtol <= 1e-8:
+            raise ValueError(f"integrator rtol must lie in (0, 1e-8], got {self.rtol}")
+        if not self.atol > 0.0:
+            raise ValueError(f"integrator atol must be > 0, got {self.atol}")
+
+
+class TankSimulator:
+    """The plant: integrates the tank from ``t`` to ``t + duration`` at a constant inlet flow.
+
+    ``h0`` initial level [m]; ``disturbance`` inflow disturbance [m^3/s] (float or
+    ``d(t)``); ``noise_std`` measurement noise [m]; ``seed`` of the noise.
+    """
+
+    def __init__(
+        self,
+        params: TankParameters,
+        h0: float,
+        disturbance: Disturbance = 0.0,
+        noise_std: float = 0.0,
+        seed: int | None = None,
+        integrator: IntegratorSettings = IntegratorSettings(),
+        t0: float = 0.0,
+    ) -> None:
+        if not math.isfinite(h0) or not 0.0 <= h0 <= params.h_max:
+            raise ValueError(f"initial level must lie in [0, h_max] = [0, {params.h_max}] m, got {h0}")
+        if not math.isfinite(noise_std) or noise_std < 0.0:
+            raise ValueError(f"noise_std must be a finite number >= 0, got {noise_std}")
+        self.params = params
+        self.integrator = integrator
+        self.noise_std = float(noise_std)
+        self._rng = np.random.default_rng(seed)
+        self._disturbance = disturbance
+        self.t = float(t0)
+        self.h = float(h0)
+        self.spilled_volume = 0.0  # m^3 that overflowed
+
+    def disturbance(self, t: float) -> float:
+        return float(self._disturbance(t)) if callable(self._disturbance) else float(self._disturbance)
+
+    def measure(self) -> float:
+        """Measured level y = h + v [m], within the sensor range [0, h_max]."""
+        y = self.h
+        if self.noise_std > 0.0:
+            y += float(self._rng.normal(0.0, self.noise_std))
+        return min(max(y, 0.0), self.params.h_max)
+
+    def step(self, q_in: float, duration: float) -> float:
+        """Apply ``q_in`` [m^3/s] for ``duration`` [s]; return the level at the end."""
+        if not math.isfinite(q_in):
+            raise ValueError(f"inlet flow must be finite, got {q_in}")
+        if not math.isfinite(duration) or duration < 0.0:
+            raise ValueError(f"duration must be finite and >= 0, got {duration}")
+        p = self.params
+        t, t_end = self.t, self.t + duration
+        q_full = p.k_v * math.sqrt(p.h_max)
+        while t_end - t > 1e-12:
+            net_in = q_in + self.disturbance(t)
+            if self.h <= 0.0 and net_in <= 0.0:
+                t = self._hold(t, t_end, lambda s: q_in + self.disturbance(s), rising=True)
+                self.h = 0.0
+                continue
+            if self.h >= p.h_max and net_in >= q_full:
+                t_prev = t
+                t = self._hold(t, t_end, lambda s: q_in + self.disturbance(s) - q_full, rising=False)
+                self.spilled_volume += self._spill(q_in, q_full, t_prev, t)
+                self.h = p.h_max
+                continue
+            t = self._integrate(q_in, t, t_end)
+        self.t = t_end
+        return self.h
+
+    def _integrate(self, q_in: float, t: float, t_end: float) -> float:
+        p = self.params
+
+        def rhs(s: float, y: np.ndarray) -> list[float]:
+            h = min(max(y[0], 0.0), p.h_max)
+            return [float(level_rate(h, q_in + self.disturbance(s), p))]
+
+        def empty(s: float, y: np.ndarray) -> float:
+            return y[0]
+
+        def full(s: float, y: np.ndarray) -> float:
+            return y[0] - p.h_max
+
+        empty.terminal, empty.direction = True, -1
+        full.terminal, full.direction = True, 1
+        sol = solve_ivp(
+            rhs, (t, t_end), [self.h], method=self.integrator.method,
+            rtol=self.integrator.rtol, atol=self.integrator.atol, events=(empty, full),
+        )
+        if sol.status < 0:
+            raise RuntimeError(f"plant integration failed: {sol.message}")
+        self.h = min(max(float(sol.y[0, -1]), 0.0), p.h_max)
+        if sol.status == 1:  # hit a limit: snap to it
+            self.h = 0.0 if sol.t_events[0].size else p.h_max
+        return float(sol.t[-1])
+
+    def _hold(self, t: float, t_end: float, net: Callable[[float], float], rising: bool) -> float:
+        """Stay at a limit until the net flow ``net(s)`` changes sign, or until ``t_end``."""
+        if not callable(self._disturbance):
+            return t_end
+        grid = np.linspace(t, t_end, 65)
+        for a, b in zip(grid[:-1], grid[1:]):
+            if (net(b) > 0.0) if rising else (net(b) < 0.0):
+                for _ in range(60):  # bisection to the instant the limit is left
+                    m = 0.5 * (a + b)
+                    if (net(m) > 0.0) if rising else (net(m) < 0.0):
+                        b = m
+                    else:
+                        a = m
+                return b
+        return t_end
+
+    def _spill(self, q_in: float, q_full: float, t0: float, t1: float) -> float:
+        if t1 <= t0:
+            return 0.0
+        grid = np.linspace(t0, t1, 33)
+        excess = [max(q_in + self.disturbance(s) - q_full, 0.0) for s in grid]
+        return float(np.trapezoid(excess, grid))
