@@ -1,0 +1,11 @@
+# Offset-free estimator (SPEC section 4). Units: m, m^3/s.
+# Augmented state z = (level h [m], inlet-flow disturbance d [m^3/s]).
+/**:
+  ros__parameters:
+    estimator:
+      process_noise_level: 1.0e-6          # Q_w[0,0] [m^2]
+      process_noise_disturbance: 1.0e-4    # Q_w[1,1] [(m^3/s)^2]
+      measurement_noise: 1.0e-4            # R [m^2]
+      initial_covariance_level: 1.0e-4     # P_0[0,0] [m^2]
+      initial_covariance_disturbance: 1.0e-4  # P_0[1,1] [(m^3/s)^2]
+      initial_disturbance: 0.0             # d_0 [m^3/s]; the initial level is tank.linearisation_level

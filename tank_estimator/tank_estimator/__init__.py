@@ -1,0 +1,1 @@
+"""Offset-free state and disturbance estimation for the conical tank (no rclpy)."""
