@@ -1,0 +1,23 @@
+# NMPC and LMPC of the conical tank (SPEC section 3). Units: m, m^3/s, s.
+# Input bounds (tank.inlet_flow_min/max) and the sample time come from tank.yaml.
+/**:
+  ros__parameters:
+    mpc:
+      horizon: 10                     # N [samples]
+      weight_tracking: 1.0            # Q_x [1/m^2]
+      weight_input_rate: 100.0        # Q_u [1/(m^3/s)^2]
+      input_rate_min: -0.01           # dq_min [m^3/s per sample]
+      input_rate_max: 0.01            # dq_max [m^3/s per sample]
+      level_min: 0.0                  # h_min [m]
+      level_max: 2.0                  # h_max of the constraint [m] (<= tank.height)
+      # Level bounds are soft (exact penalty): when they can be met the solution is the
+      # hard-constrained one; when no input can meet them (e.g. an empty tank drained by
+      # a disturbance) the controller still returns the least-violating input.
+      level_slack_weight_linear: 1000.0     # rho_1 [1/m]
+      level_slack_weight_quadratic: 100.0   # rho_2 [1/m^2]
+    nmpc:
+      max_iterations: 100
+      tolerance: 1.0e-10
+    lmpc:
+      max_iterations: 20000
+      tolerance: 1.0e-6               # ADMM tolerance; the solution is then polished (exact active set)

@@ -1,0 +1,125 @@
+r"""Linear MPC on the zero-order-hold linearisation, a QP built once for OSQP.
+
+Sparse formulation in deviation variables dx = h - h_L with absolute inputs at
+the interface: v = (u_0, dx_1, s_1, ..., u_{N-1}, dx_N, s_N)::
+
+    min 1/2 v' P v + q' v    s.t.  l <= A v <= u
+
+* dynamics rows   dx_{k+1} - a_d dx_k - b_d u_k = b_d (d - q_L)   (k = 0: + a_d dx_0)
+* rate rows       dq_min <= u_k - u_{k-1} <= dq_max              (k = 0: u_{-1} = u_prev)
+* soft level rows dx_k + s_k >= h_min - h_L,  dx_k - s_k <= h_max - h_L
+* bound rows      q_min <= u_k <= q_max,  s_k >= 0
+
+The input is scaled, u_k = q_span * v_u (q_span = q_max - q_min), so that all
+variables are O(1) and OSQP converges in few iterations.
+P and A are constant (they hold only a_d, b_d and the weights) and are
+factorised once; each sample only q, l and u change (x_0, u_{-1}, d, r_k). The
+solution is polished (exact active set) and OSQP warm-starts from the previous
+one.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from tank_mpc.base import RecedingHorizonController
+from tank_mpc.settings import MPCSettings, MPCSolution
+from tank_plant.model import LinearModel, TankParameters, linearise
+
+
+class LMPC(RecedingHorizonController):
+    """Linear MPC (see the module docstring)."""
+
+    name = "lmpc"
+
+    def __init__(self, params: TankParameters, settings: MPCSettings, model: LinearModel | None = None) -> None:
+        super().__init__(params, settings)
+        self.model = linearise(params) if model is None else model
+        N, m, st = settings.N, self.model, settings
+        n = 3 * N
+        iu, ix, isl = np.arange(0, n, 3), np.arange(1, n, 3), np.arange(2, n, 3)
+        self._iu, self._ix, self._isl = iu, ix, isl
+        # Cost: Q_x sum_{k=1}^{N-1} dx_k^2 + Q_u sum_k (u_k - u_{k-1})^2 + rho_2 s^2 (times 2 for OSQP's 1/2).
+        P = sp.lil_matrix((n, n))
+        for k in range(N):
+            if k + 1 <= N - 1:
+                P[ix[k], ix[k]] += 2.0 * st.Q_x
+            P[isl[k], isl[k]] += 2.0 * st.rho_2
+            P[iu[k], iu[k]] += 2.0 * st.Q_u
+            if k >= 1:
+                P[iu[k - 1], iu[k - 1]] += 2.0 * st.Q_u
+                P[iu[k], iu[k - 1]] -= 2.0 * st.Q_u
+                P[iu[k - 1], iu[k]] -= 2.0 * st.Q_u
+        rows: list[dict[int, float]] = []
+        for k in range(N):
+            dyn = {ix[k]: 1.0, iu[k]: -m.b_d}
+            if k >= 1:
+                dyn[ix[k - 1]] = -m.a_d
+            rate = {iu[k]: 1.0}
+            if k >= 1:
+                rate[iu[k - 1]] = -1.0
+            rows += [dyn, rate, {ix[k]: 1.0, isl[k]: 1.0}, {ix[k]: 1.0, isl[k]: -1.0}, {iu[k]: 1.0}, {isl[k]: 1.0}]
+        A = sp.lil_matrix((len(rows), n))
+        for i, row in enumerate(rows):
+            for j, value in row.items():
+                A[i, j] = value
+        self._rows_per_stage = 6
+        scale = np.ones(n)
+        scale[iu] = params.q_max - params.q_min
+        self._scale = scale
+        D = sp.diags(scale)
+        self._P = sp.triu((D @ P.tocsc() @ D).tocsc(), format="csc")
+        self._A = (A.tocsc() @ D).tocsc()
+        self._solver = osqp.OSQP()
+        self._solver.setup(
+            self._P, np.zeros(n), self._A, np.zeros(len(rows)), np.zeros(len(rows)),
+            verbose=False, eps_abs=st.lmpc_tol, eps_rel=st.lmpc_tol, max_iter=st.lmpc_max_iter,
+            polishing=True, warm_starting=True, adaptive_rho=True,
+        )
+
+    def predict(self, x0: float, inputs: np.ndarray, d: float) -> np.ndarray:
+        m = self.model
+        dx = [x0 - m.h_L]
+        for u_k in inputs:
+            dx.append(m.step(dx[-1], float(u_k) - m.q_L, d))
+        return np.array(dx) + m.h_L
+
+    def _reset_solver(self) -> None:
+        self._solver.warm_start(x=np.zeros(3 * self.N), y=np.zeros(self._A.shape[0]))
+
+    def _vectors(self, x0: float, u_prev: float, d: float, r: np.ndarray) -> tuple[np.ndarray, ...]:
+        N, m, st, p = self.N, self.model, self.settings, self.params
+        q = np.zeros(3 * N)
+        q[self._ix[: N - 1]] = -2.0 * st.Q_x * (r[1:] - m.h_L)
+        q[self._iu[0]] = -2.0 * st.Q_u * u_prev
+        q[self._isl] = st.rho_1
+        inf = np.inf
+        l = np.empty(self._A.shape[0])
+        u = np.empty(self._A.shape[0])
+        c = m.b_d * (d - m.q_L)
+        for k in range(N):
+            i = self._rows_per_stage * k
+            dyn = c + (m.a_d * (x0 - m.h_L) if k == 0 else 0.0)
+            shift = u_prev if k == 0 else 0.0
+            l[i:i + 6] = [dyn, st.dq_min + shift, st.h_min - m.h_L, -inf, p.q_min, 0.0]
+            u[i:i + 6] = [dyn, st.dq_max + shift, inf, st.h_max - m.h_L, p.q_max, inf]
+        return q * self._scale, l, u
+
+    def _solve(self, x0: float, u_prev: float, d: float, r: np.ndarray) -> MPCSolution | None:
+        q, l, u = self._vectors(x0, u_prev, d, r)
+        start = time.perf_counter()
+        self._solver.update(q=q, l=l, u=u)
+        res = self._solver.solve(raise_error=False)
+        solve_time = time.perf_counter() - start
+        status = res.info.status
+        info = dict(solver_status=str(status), iterations=int(res.info.iter), solve_time=solve_time)
+        v = None if res.x is None else np.asarray(res.x, dtype=float) * self._scale
+        if res.info.status_val != osqp.SolverStatus.OSQP_SOLVED or v is None or not np.all(np.isfinite(v)):
+            return MPCSolution(u=u_prev, success=False, status="failed", cost=float("nan"),
+                               levels=np.array([]), inputs=np.array([]), **info)
+        levels = np.concatenate(([x0], v[self._ix] + self.model.h_L))
+        return self._result(v[self._iu], levels, u_prev, success=True, status="optimal",
+                            cost=float(res.info.obj_val), **info)
