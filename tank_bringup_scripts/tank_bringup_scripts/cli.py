@@ -1,0 +1,79 @@
+"""Command-line options shared by the scripts: parameter files, scenario and tuning overrides."""
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+
+from tank_bringup_scripts.scenario import Scenario, load_scenario
+from tank_estimator.filters import EstimatorTuning, load_estimator_tuning
+from tank_mpc.reference import ReferenceProfile
+from tank_mpc.settings import MPCSettings, load_mpc_settings
+from tank_plant.model import TankParameters, default_tank_file, load_tank_parameters
+from tank_plant.params import package_config
+
+
+@dataclass(frozen=True)
+class Configuration:
+    params: TankParameters
+    settings: MPCSettings
+    tuning: EstimatorTuning
+    scenario: Scenario
+
+
+def add_configuration_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", choices=["paper"], default="paper",
+                        help="built-in scenario (config/scenario.yaml of tank_bringup_scripts)")
+    parser.add_argument("--params-file", action="append", default=[], metavar="YAML",
+                        help="extra ROS parameter file(s) overriding the packages' defaults (tank, controller, "
+                             "estimator and scenario parameters alike); may be repeated")
+    g = parser.add_argument_group("scenario overrides")
+    g.add_argument("--step-times", type=float, nargs="+", metavar="T", help="reference step times [s]")
+    g.add_argument("--levels", type=float, nargs="+", metavar="H",
+                   help="reference levels [m]: the initial one, then one after each step time")
+    g.add_argument("--initial-level", type=float, help="h(0) [m] (steady state)")
+    g.add_argument("--duration", type=float, help="[s]")
+    g.add_argument("--disturbance", type=float, help="unmeasured inlet-flow disturbance [m^3/s]")
+    g.add_argument("--disturbance-start", type=float, help="time the disturbance starts [s]")
+    g.add_argument("--noise", type=float, help="measurement noise standard deviation [m]")
+    g.add_argument("--seed", type=int, help="seed of the measurement noise")
+    g = parser.add_argument_group("controller overrides")
+    g.add_argument("--horizon", type=int, help="prediction horizon N [samples]")
+    g.add_argument("--q-x", type=float, help="tracking weight Q_x")
+    g.add_argument("--q-u", type=float, help="input-rate weight Q_u")
+
+
+def configuration_files(extra: list[str]) -> dict[str, list[str]]:
+    return {
+        "tank": [default_tank_file(), *extra],
+        "controller": [str(package_config("tank_mpc", "controller.yaml")), *extra],
+        "estimator": [str(package_config("tank_estimator", "estimator.yaml")), *extra],
+        "scenario": [str(package_config("tank_bringup_scripts", "scenario.yaml")), *extra],
+    }
+
+
+def load_configuration(args: argparse.Namespace) -> Configuration:
+    """Package defaults, then ``--params-file`` files, then the command-line overrides.
+    Bad values raise ValueError naming the parameter."""
+    files = configuration_files(args.params_file)
+    params = load_tank_parameters(*files["tank"])
+    settings = load_mpc_settings(*files["controller"]).replace(
+        **{k: v for k, v in (("N", args.horizon), ("Q_x", args.q_x), ("Q_u", args.q_u)) if v is not None})
+    settings.check_against(params)
+    tuning = load_estimator_tuning(*files["estimator"])
+    scenario = load_scenario(*files["scenario"])
+    reference = scenario.reference
+    if args.step_times is not None or args.levels is not None:
+        times = args.step_times if args.step_times is not None else reference.times[1:]
+        levels = args.levels if args.levels is not None else reference.levels
+        if len(levels) != len(times) + 1:
+            raise ValueError(f"--levels needs one more value than --step-times ({len(times)} step times, "
+                             f"{len(levels)} levels)")
+        reference = ReferenceProfile([0.0, *times], levels)
+    scenario = scenario.with_overrides(
+        reference=reference, initial_level=args.initial_level, duration=args.duration,
+        disturbance=args.disturbance, disturbance_start=args.disturbance_start,
+        noise_std=args.noise, seed=args.seed,
+    )
+    if not 0.0 <= scenario.initial_level <= params.h_max:
+        raise ValueError(f"initial level must lie in [0, {params.h_max}] m, got {scenario.initial_level}")
+    return Configuration(params, settings, tuning, scenario)

@@ -1,0 +1,74 @@
+"""Closed-loop scenarios: the paper's, from ``config/scenario.yaml``, with overrides."""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, replace
+from typing import Any
+
+from tank_mpc.reference import ReferenceProfile
+from tank_plant.model import TankParameters, steady_state_flow
+from tank_plant.params import ParameterFileError, package_config, read_parameter_files, require
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """``initial_level`` [m]; ``reference``; ``duration`` [s]; a step of the unmeasured
+    inlet-flow ``disturbance`` [m^3/s] at ``disturbance_start`` [s]; measurement
+    ``noise_std`` [m] with ``seed``; ``initial_flow`` [m^3/s] (default: steady state)."""
+
+    initial_level: float
+    reference: ReferenceProfile
+    duration: float
+    disturbance: float = 0.0
+    disturbance_start: float = 0.0
+    noise_std: float = 0.0
+    seed: int = 0
+    initial_flow: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("initial_level", "duration", "disturbance", "disturbance_start", "noise_std"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"scenario.{name} must be finite")
+        if self.duration <= 0.0:
+            raise ValueError(f"scenario.duration must be > 0, got {self.duration}")
+        if self.noise_std < 0.0:
+            raise ValueError(f"scenario.noise_std must be >= 0, got {self.noise_std}")
+
+    def disturbance_at(self, t: float) -> float:
+        return self.disturbance if t >= self.disturbance_start else 0.0
+
+    def samples(self, params: TankParameters) -> int:
+        return int(round(self.duration / params.T_s))
+
+    def flow0(self, params: TankParameters) -> float:
+        return float(steady_state_flow(self.initial_level, params)) if self.initial_flow is None else self.initial_flow
+
+    def with_overrides(self, **changes: Any) -> "Scenario":
+        return replace(self, **{k: v for k, v in changes.items() if v is not None})
+
+
+def load_scenario(*paths: str | os.PathLike[str]) -> Scenario:
+    files = [str(p) for p in paths] or [str(package_config("tank_bringup_scripts", "scenario.yaml"))]
+    values = read_parameter_files(files)
+    source = ", ".join(files)
+    try:
+        return Scenario(
+            initial_level=require(values, "scenario.initial_level", float, source),
+            reference=ReferenceProfile(require(values, "scenario.reference_times", list, source),
+                                       require(values, "scenario.reference_levels", list, source)),
+            duration=require(values, "scenario.duration", float, source),
+            disturbance=require(values, "scenario.disturbance", float, source),
+            disturbance_start=require(values, "scenario.disturbance_start", float, source),
+            noise_std=require(values, "scenario.noise_std", float, source),
+            seed=require(values, "scenario.seed", int, source),
+        )
+    except ParameterFileError:
+        raise
+    except ValueError as exc:
+        raise ParameterFileError(f"{source}: {exc}") from exc
+
+
+def paper_scenario() -> Scenario:
+    """The paper's scenario as shipped in ``config/scenario.yaml``."""
+    return load_scenario()
