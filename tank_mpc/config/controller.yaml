@@ -16,8 +16,12 @@
       level_slack_weight_linear: 1000.0     # rho_1 [1/m]
       level_slack_weight_quadratic: 100.0   # rho_2 [1/m^2]
     nmpc:
+      solver: sqp                     # sqp (SQP + qpOASES) | ipopt; read-only
       max_iterations: 100
       tolerance: 1.0e-10
     lmpc:
       max_iterations: 20000
       tolerance: 1.0e-6               # ADMM tolerance; the solution is then polished (exact active set)
+    mode: nmpc                        # nmpc | lmpc, switch at run time: ros2 param set /tank/controller mode lmpc
+    estimate_timeout: 5.0             # an estimate older than this [s] is stale: safe input, ERROR
+    estimate_wait: 0.5                # wall seconds a sample waits for its estimate

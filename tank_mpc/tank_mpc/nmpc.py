@@ -78,10 +78,17 @@ class NMPC(RecedingHorizonController):
         self._ubg = np.tile([0.0, settings.dq_max, inf, settings.h_max], N)
         self._lbw = np.tile([params.q_min, -inf, 0.0], N)
         self._ubw = np.tile([params.q_max, inf, inf], N)
-        plugin = "ipopt" if solver == "ipopt" else "sqpmethod"
-        with _licence_banner_silenced():
-            self._solver = ca.nlpsol("nmpc", plugin, nlp, self._solver_options(solver, settings))
+        self._nlp = nlp
+        self._build_solver()
         self._warm: dict[str, np.ndarray] | None = None
+
+    def _build_solver(self) -> None:
+        # A fresh solver also means fresh QP-solver memory: CasADi's qpOASES interface
+        # hot-starts every QP from the last one, and after a failed QP that state stays
+        # broken, so every later solve failed too, even after reset().
+        plugin = "ipopt" if self.solver_name == "ipopt" else "sqpmethod"
+        with _licence_banner_silenced():
+            self._solver = ca.nlpsol("nmpc", plugin, self._nlp, self._solver_options(self.solver_name, self.settings))
 
     @staticmethod
     def _solver_options(solver: str, settings: MPCSettings) -> dict[str, Any]:
@@ -106,6 +113,7 @@ class NMPC(RecedingHorizonController):
 
     def _reset_solver(self) -> None:
         self._warm = None
+        self._build_solver()
 
     @staticmethod
     def _shift(v: np.ndarray, block: int) -> np.ndarray:

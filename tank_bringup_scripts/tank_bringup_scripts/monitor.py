@@ -1,0 +1,102 @@
+"""The run script's own node: watches the stack, starts the lockstep plant, shows progress."""
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+from std_msgs.msg import Float64
+from std_srvs.srv import Trigger
+
+from tank_plant.ros_interface import DATA_QOS, EVENT_QOS, Topics, resolve
+
+PROGRESS_PERIOD = 1.0
+
+
+class StopRequested(Exception):
+    """Ctrl-C or SIGTERM reached the run script."""
+
+
+class Monitor:
+    def __init__(self, namespace: str, quiet: bool = False) -> None:
+        rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+        self.node = Node("run_monitor", namespace=namespace)
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+        self.quiet = quiet
+        self.controller = resolve(namespace, "controller")
+        self.estimator = resolve(namespace, "estimator")
+        self.controller_has_reference = False
+        self.controller_connected = False
+        self.estimator_connected = False
+        self.t = 0.0
+        self.level = float("nan")
+        self.flow = float("nan")
+        self.node.create_subscription(DiagnosticArray, Topics.DIAGNOSTICS, self._on_diagnostics, EVENT_QOS)
+        self.node.create_subscription(Float64, Topics.TRUE_LEVEL, self._on_level, DATA_QOS)
+        self.node.create_subscription(Float64, Topics.INLET_FLOW, self._on_flow, DATA_QOS)
+        self.start_client = self.node.create_client(Trigger, resolve(namespace, "plant/start"))
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            values = {kv.key: kv.value for kv in status.values}
+            if status.name == self.controller:
+                if values.get("reference_source", "none") != "none":
+                    self.controller_has_reference = True
+                if values.get("estimate_connected") == "True" or "t_s" in values:
+                    self.controller_connected = True
+                if "t_s" in values:
+                    self.t = float(values["t_s"])
+            elif status.name == self.estimator and values.get("inputs_connected") == "True":
+                self.estimator_connected = True
+
+    @property
+    def stack_ready(self) -> bool:
+        """The controller has its reference and its estimate stream; the estimator its inputs."""
+        return self.controller_has_reference and self.controller_connected and self.estimator_connected
+
+    def _on_level(self, msg: Float64) -> None:
+        self.level = msg.data
+
+    def _on_flow(self, msg: Float64) -> None:
+        self.flow = msg.data
+
+    def spin(self, seconds: float = 0.05) -> None:
+        self.executor.spin_once(timeout_sec=seconds)
+
+    def wait_until(self, done: Callable[[], bool], check: Callable[[], None], deadline: float, what: str) -> None:
+        while not done():
+            check()
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"timed out waiting for {what}")
+            self.spin()
+
+    def start_plant(self, check: Callable[[], None], deadline: float) -> None:
+        self.wait_until(lambda: self.start_client.service_is_ready(), check, deadline, "the plant's start service")
+        while True:  # the plant refuses until its controller and estimator are connected
+            future = self.start_client.call_async(Trigger.Request())
+            self.wait_until(future.done, check, deadline, "the plant to start")
+            if future.result().success:
+                return
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"the plant did not start: {future.result().message}")
+            self.spin(0.05)
+
+    def progress(self, done: Callable[[], bool], check: Callable[[], None], duration: float) -> None:
+        last = 0.0
+        while not done():
+            check()
+            self.spin()
+            now = time.monotonic()
+            if not self.quiet and now - last >= PROGRESS_PERIOD:
+                last = now
+                print(f"  t = {self.t:7.1f} / {duration:.0f} s   level = {self.level:.4f} m   "
+                      f"inlet flow = {self.flow:.5f} m^3/s", flush=True)
+
+    def close(self) -> None:
+        self.node.destroy_node()
+        rclpy.try_shutdown()

@@ -1,0 +1,257 @@
+"""Bring up one tank's stack as separate processes, run a scenario, record a bag.
+
+``python -m tank_bringup_scripts.run --mode nmpc --scenario paper --clock lockstep
+--duration 400 --bag DIR [--csv FILE]`` starts the recorder, the reference
+publisher, the estimator, the controller and the plant, each its own process
+with the packages' parameter files, waits until the graph is connected (the
+recorder matched, the controller has its reference), starts the plant, shows
+the progress (sim time, level, flow), and at the end or on Ctrl-C / SIGTERM
+stops every process (SIGINT, then SIGKILL after 5 s) so the bag is finalized.
+Exits non-zero if a node died. By default the stack runs in its own ROS domain
+with localhost-only discovery.
+"""
+from __future__ import annotations
+
+import argparse
+import ctypes
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from tank_bringup_scripts.cli import add_configuration_arguments, configuration_files, load_configuration
+from tank_bringup_scripts.closed_loop import MODES
+
+CLOCK_MODES = ("lockstep", "realtime", "accelerated")
+STOP_TIMEOUT = 5.0
+DEFAULT_DOMAIN_ID = 42
+#: Topics each node publishes: the recorder waits for them before the plant starts.
+NODE_TOPICS = {
+    "reference_publisher": [],
+    "estimator": ["state_estimate", "level_estimate", "disturbance_estimate", "/diagnostics"],
+    "controller": ["inlet_flow", "predicted_level", "controller_mode"],
+    "plant": ["level", "true_level", "applied_inlet_flow"],
+}
+
+
+def _die_with_parent() -> None:
+    """In the child: get SIGINT when the run script dies, so no node is orphaned."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGINT)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+@dataclass
+class Child:
+    name: str
+    process: subprocess.Popen
+    log: Path
+    stopping: bool = False
+    lines: list[str] = field(default_factory=list)
+
+    def tail(self, n: int = 15) -> str:
+        try:
+            return "\n".join(self.log.read_text(errors="replace").splitlines()[-n:])
+        except OSError:
+            return ""
+
+
+class Stack:
+    """The child processes of one run."""
+
+    def __init__(self, logdir: Path, env: dict[str, str]) -> None:
+        self.logdir, self.env = logdir, env
+        self.children: list[Child] = []
+
+    def start(self, name: str, module: str, ros_args: list[str], watch_stdout: bool = False) -> Child:
+        log = self.logdir / f"{name}.log"
+        handle = open(log, "w")
+        process = subprocess.Popen(
+            [sys.executable, "-m", module, "--ros-args", *ros_args],
+            stdout=subprocess.PIPE if watch_stdout else handle, stderr=handle, env=self.env,
+            start_new_session=True, preexec_fn=_die_with_parent, text=True,
+        )
+        child = Child(name, process, log)
+        if watch_stdout:
+            threading.Thread(target=self._pump, args=(child, handle), daemon=True).start()
+        self.children.append(child)
+        return child
+
+    @staticmethod
+    def _pump(child: Child, handle) -> None:
+        for line in child.process.stdout:
+            child.lines.append(line.rstrip("\n"))
+            handle.write(line)
+            handle.flush()
+
+    def dead(self) -> list[Child]:
+        return [c for c in self.children if not c.stopping and c.process.poll() is not None]
+
+    def stop(self, child: Child) -> None:
+        child.stopping = True
+        if child.process.poll() is None:
+            child.process.send_signal(signal.SIGINT)
+        try:
+            child.process.wait(STOP_TIMEOUT)
+        except subprocess.TimeoutExpired:
+            child.process.kill()
+            child.process.wait()
+
+    def stop_all(self) -> None:
+        for child in reversed(self.children):  # the recorder, started first, stops last
+            self.stop(child)
+
+
+def stack_environment(domain_id: int | None, localhost_only: bool) -> dict[str, str]:
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(domain_id if domain_id is not None else env.get("ROS_DOMAIN_ID", DEFAULT_DOMAIN_ID))
+    if localhost_only:
+        env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    return env
+
+
+def run_parameters(args: argparse.Namespace, config, bag: Path | None) -> dict:
+    """The parameters of this run, per node, as a ROS parameter file."""
+    sim_time = args.clock != "realtime"
+    s, sc = config.settings, config.scenario
+    nodes = {
+        "/**": {"use_sim_time": sim_time},
+        "/**/plant": {
+            "use_sim_time": False, "clock_mode": args.clock, "real_time_factor": float(args.rate),
+            "initial_level": sc.initial_level, "disturbance": sc.disturbance,
+            "disturbance_start": sc.disturbance_start, "noise_std": sc.noise_std, "seed": sc.seed,
+            "stop_time": float(sc.duration), "lockstep.autostart": False,
+        },
+        "/**/controller": {"mode": args.mode, "mpc.horizon": s.N, "mpc.weight_tracking": s.Q_x,
+                           "mpc.weight_input_rate": s.Q_u},
+        "/**/reference_publisher": {"scenario.reference_times": [float(t) for t in sc.reference.times],
+                                    "scenario.reference_levels": [float(v) for v in sc.reference.levels]},
+    }
+    if bag is not None:
+        waits = [t for node in NODE_TOPICS.values() for t in node]
+        if args.clock != "realtime":
+            waits.append("/clock")
+        nodes["/**/recorder"] = {"bag": str(bag), "wait_for": waits, "use_sim_time": sim_time}
+    return {name: {"ros__parameters": values} for name, values in nodes.items()}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="run", description=__doc__.splitlines()[0])
+    parser.add_argument("--mode", choices=MODES, default="nmpc")
+    parser.add_argument("--clock", choices=CLOCK_MODES, default="lockstep")
+    parser.add_argument("--rate", type=float, default=10.0, help="real-time factor of --clock accelerated")
+    parser.add_argument("--bag", type=Path, help="record the run into this rosbag2 directory (MCAP)")
+    parser.add_argument("--csv", type=Path, help="write the samples in the columns of the offline simulate (needs --bag)")
+    parser.add_argument("--namespace", default="/tank", help="namespace of the tank's nodes")
+    parser.add_argument("--domain-id", type=int, help=f"ROS_DOMAIN_ID (default: the environment's, else {DEFAULT_DOMAIN_ID})")
+    parser.add_argument("--network-discovery", action="store_true",
+                        help="discover peers on the network too (default: localhost only)")
+    parser.add_argument("--timeout", type=float, default=120.0, help="wall seconds allowed for start-up")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    add_configuration_arguments(parser)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        config = load_configuration(args)
+    except ValueError as exc:
+        parser.error(str(exc))
+    if args.csv and not args.bag:
+        parser.error("--csv needs --bag (the samples are read back from the bag)")
+    if args.bag and args.bag.exists():
+        parser.error(f"--bag {args.bag} exists already; rosbag2 bags are never overwritten")
+    env = stack_environment(args.domain_id, not args.network_discovery)
+    os.environ.update(env)  # this process's own node joins the same domain
+    workdir = Path(tempfile.mkdtemp(prefix="tank_run_"))
+    run_file = workdir / "run.yaml"
+    run_file.write_text(yaml.safe_dump(run_parameters(args, config, args.bag)))
+    files = configuration_files(args.params_file)
+    common = ["-r", f"__ns:={args.namespace}"]
+
+    def params(*package_files: str) -> list[str]:
+        out = []
+        for f in [files["tank"][0], *package_files, *args.params_file, str(run_file)]:
+            out += ["--params-file", f]
+        return out
+
+    from tank_bringup_scripts.monitor import Monitor, StopRequested  # rclpy only from here on
+
+    stack = Stack(workdir, env)
+    monitor = Monitor(args.namespace, quiet=args.quiet)
+    stop = {"signal": None}
+
+    def on_signal(signum, _frame):
+        stop["signal"] = signum
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    code = 0
+    t_wall = time.monotonic()
+    try:
+        recorder = None
+        if args.bag:
+            args.bag.parent.mkdir(parents=True, exist_ok=True)
+            recorder = stack.start("recorder", "tank_bringup_scripts.recorder", common + params(), watch_stdout=True)
+        stack.start("reference_publisher", "tank_bringup_scripts.reference_publisher",
+                    common + params(files["scenario"][0]))
+        stack.start("estimator", "tank_estimator.estimator_node", common + params(files["estimator"][0]))
+        stack.start("controller", "tank_mpc.controller_node", common + params(files["controller"][0]))
+        plant = stack.start("plant", "tank_plant.plant_node",
+                            common + params(str(Path(files["tank"][0]).with_name("plant.yaml"))))
+
+        def check() -> None:
+            if stop["signal"] is not None:
+                raise StopRequested(f"signal {signal.Signals(stop['signal']).name}")
+            dead = [c for c in stack.dead() if not (c is plant and c.process.returncode == 0)]
+            if dead:
+                raise RuntimeError("; ".join(f"node '{c.name}' died (exit code {c.process.returncode}):\n{c.tail()}" for c in dead))
+
+        deadline = time.monotonic() + args.timeout
+        monitor.wait_until(lambda: (recorder is None or "recorder ready" in recorder.lines) and monitor.stack_ready,
+                           check, deadline, "the stack to connect")
+        if args.clock == "lockstep":
+            monitor.start_plant(check, deadline)
+        monitor.progress(lambda: plant.process.poll() is not None, check, config.scenario.duration)
+        if plant.process.returncode != 0:
+            raise RuntimeError(f"node 'plant' died (exit code {plant.process.returncode}):\n{plant.tail()}")
+        print(f"run finished: {config.scenario.duration:.0f} s of plant time in {time.monotonic() - t_wall:.1f} s wall "
+              f"({args.mode}, {args.clock})", flush=True)
+    except StopRequested as exc:
+        print(f"run stopped: {exc}", file=sys.stderr, flush=True)
+        code = 130 if stop["signal"] == signal.SIGINT else 143
+    except (RuntimeError, TimeoutError) as exc:
+        print(f"run failed: {exc}", file=sys.stderr, flush=True)
+        code = 1
+    finally:
+        stack.stop_all()
+        monitor.close()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    unclean = [c for c in stack.children if c.process.returncode not in (0, -signal.SIGINT, 130)]
+    if unclean and code == 0:
+        print("run failed: " + "; ".join(f"{c.name} exited with {c.process.returncode}" for c in unclean), file=sys.stderr)
+        code = 1
+    print(f"node logs: {workdir}", file=sys.stderr, flush=True)
+    if args.bag:
+        print(f"bag: {args.bag}", flush=True)
+    if code == 0 and args.csv:
+        from tank_bringup_scripts.bag_io import read_closed_loop
+
+        read_closed_loop(args.bag, args.namespace).write_csv(args.csv)
+        print(f"csv: {args.csv}", flush=True)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,286 @@
+"""ROS 2 node ``plant``: the simulated conical tank.
+
+Publishes, at every sample t_k = k*T_s, in this order: ``applied_inlet_flow``
+(the mean flow applied since the previous sample), ``level`` (measured) and
+``true_level``; applies the last command received on ``inlet_flow``.
+
+Clock modes (parameter ``clock_mode``, read-only):
+
+* ``realtime``: wall time; samples on a wall timer.
+* ``accelerated``: publishes ``/clock`` in steps of ``clock_step`` at
+  ``real_time_factor`` times wall speed; the other nodes run with use_sim_time.
+* ``lockstep``: publishes ``/clock`` and advances sim time as fast as the other
+  nodes allow, deterministically. Per sample k: publish /clock = t_k, then
+  applied flow, level and true level; wait for the sample's command on
+  ``inlet_flow`` (at most ``lockstep.step_timeout`` wall seconds); apply it and
+  integrate to t_{k+1}. Starts when a controller and an estimator are connected
+  (``lockstep.autostart``) or on the ``~/start`` service, and, with
+  ``stop_time`` > 0, exits after the command of the last sample before it.
+"""
+from __future__ import annotations
+
+import time
+
+from builtin_interfaces.msg import Time as TimeMsg
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock as ClockMsg
+from std_msgs.msg import Float64
+from std_srvs.srv import Trigger
+
+from tank_plant.params import package_config, read_parameter_files
+from tank_plant.process import PlantProcess, ValveSettings
+from tank_plant.ros_interface import (
+    DATA_QOS, DEFAULT_NAMESPACE, EVENT_QOS, ParameterSpec, Topics, accepted, check_choices, declare_parameters,
+    declare_tank_parameters,
+    diagnostic_array, diagnostic_status, finite_float, rejected, run_node,
+)
+
+CLOCK_MODES = ("realtime", "accelerated", "lockstep")
+NS_PER_S = 1_000_000_000
+#: While waiting for a command in lockstep, /clock is published again this often
+#: (wall seconds): the clock subscriptions of rclpy are best-effort.
+CLOCK_REPEAT = 0.05
+WATCHDOG_PERIOD = 0.005
+
+
+PLANT_SPECS = [
+    ParameterSpec("clock_mode", "realtime | accelerated | lockstep", read_only=True, choices=CLOCK_MODES),
+    ParameterSpec("real_time_factor", "accelerated mode: sim seconds per wall second", minimum=1e-3, maximum=1e4, read_only=True),
+    ParameterSpec("clock_step", "accelerated mode: /clock step [s of sim time]", minimum=1e-3, maximum=10.0, read_only=True),
+    ParameterSpec("initial_level", "level at start h(0) [m]", minimum=0.0, read_only=True),
+    ParameterSpec("initial_flow", "inlet flow before the first command [m^3/s]; < 0: steady state of h(0)", read_only=True),
+    ParameterSpec("disturbance", "unmeasured inlet-flow disturbance [m^3/s]", minimum=-1.0, maximum=1.0),
+    ParameterSpec("disturbance_start", "sim time the disturbance starts [s]", minimum=0.0),
+    ParameterSpec("noise_std", "measurement noise standard deviation [m]", minimum=0.0, maximum=1.0, read_only=True),
+    ParameterSpec("seed", "seed of the measurement noise", minimum=0, read_only=True),
+    ParameterSpec("command_timeout", "no valid command for this long [s] -> fail-safe flow", minimum=1e-3),
+    ParameterSpec("failsafe_flow", "fail-safe inlet flow [m^3/s] (0 closes the inlet)", minimum=0.0),
+    ParameterSpec("stop_time", "sim time [s] at which the plant stops and exits; 0 runs forever", minimum=0.0, read_only=True),
+    ParameterSpec("lockstep.autostart", "lockstep: start once a controller and an estimator are connected", read_only=True),
+    ParameterSpec("lockstep.step_timeout", "lockstep: wall seconds to wait for a sample's command", minimum=1e-3, maximum=60.0),
+]
+
+
+class PlantNode(Node):
+    """The simulated tank (see the module docstring)."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__("plant", namespace=kwargs.pop("namespace", DEFAULT_NAMESPACE), **kwargs)
+        self.params = declare_tank_parameters(self)
+        defaults = read_parameter_files([package_config("tank_plant", "plant.yaml")])
+        defaults["stop_time"] = 0.0
+        values = declare_parameters(self, PLANT_SPECS, defaults)
+        if values["initial_level"] > self.params.h_max:
+            raise ValueError(f"parameter 'initial_level' must be <= tank.height ({self.params.h_max}), got {values['initial_level']}")
+        self.mode = values["clock_mode"]
+        self.T_s_ns = int(round(self.params.T_s * NS_PER_S))
+        self._disturbance = (values["disturbance"], values["disturbance_start"])
+        valve = ValveSettings(
+            initial_flow=None if values["initial_flow"] < 0.0 else values["initial_flow"],
+            command_timeout=values["command_timeout"], failsafe_flow=values["failsafe_flow"],
+        )
+        self.process = PlantProcess(self.params, values["initial_level"], valve, disturbance=self._disturbance_at,
+                                    noise_std=values["noise_std"], seed=values["seed"])
+        self.stop_ns = int(round(values["stop_time"] * NS_PER_S))
+        self.step_timeout = values["lockstep.step_timeout"]
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        self.pub_level = self.create_publisher(Float64, Topics.LEVEL, DATA_QOS)
+        self.pub_true_level = self.create_publisher(Float64, Topics.TRUE_LEVEL, DATA_QOS)
+        self.pub_applied = self.create_publisher(Float64, Topics.APPLIED_FLOW, DATA_QOS)
+        self.pub_diagnostics = self.create_publisher(DiagnosticArray, Topics.DIAGNOSTICS, EVENT_QOS)
+        self.pub_clock = None if self.mode == "realtime" else self.create_publisher(ClockMsg, Topics.CLOCK, EVENT_QOS)
+        self.sub_command = self.create_subscription(Float64, Topics.INLET_FLOW, self._on_command, DATA_QOS)
+
+        self.k = 0
+        self.t_ns = 0
+        self.finished = False
+        self._warn_at = 0.0
+        self._last_warning = ""
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        if self.mode == "realtime":
+            self._wall_start = time.monotonic()
+            self.create_timer(self.params.T_s, self._on_realtime_sample, clock=steady)
+            self._publish_sample()
+        elif self.mode == "accelerated":
+            self.clock_step_ns = int(round(values["clock_step"] * NS_PER_S))
+            self.create_timer(values["clock_step"] / values["real_time_factor"], self._on_accelerated_tick, clock=steady)
+            self._publish_clock()
+            self._publish_sample()
+        else:
+            self.running = False
+            self.waiting_since = 0.0
+            self.command_received = False
+            self.autostart = values["lockstep.autostart"]
+            self.create_service(Trigger, "~/start", self._on_start)
+            self.create_timer(WATCHDOG_PERIOD, self._on_lockstep_watchdog, clock=steady)
+        self.get_logger().info(f"plant ready: clock_mode={self.mode}, h(0)={values['initial_level']} m, "
+                               f"T_s={self.params.T_s} s")
+
+    # -- parameters ------------------------------------------------------------------
+    def _on_set_parameters(self, parameters: list[Parameter]):
+        for p in parameters:
+            reason = check_choices(PLANT_SPECS, p.name, p.value)
+            if reason:
+                return rejected(reason)
+            if p.name == "failsafe_flow" and not self.params.q_min <= p.value <= self.params.q_max:
+                return rejected(f"failsafe_flow must lie in [{self.params.q_min}, {self.params.q_max}] m^3/s")
+        for p in parameters:
+            if p.name == "disturbance":
+                self._disturbance = (p.value, self._disturbance[1])
+            elif p.name == "disturbance_start":
+                self._disturbance = (self._disturbance[0], p.value)
+            elif p.name in ("command_timeout", "failsafe_flow"):
+                valve = self.process.valve
+                self.process.valve = ValveSettings(
+                    valve.initial_flow,
+                    p.value if p.name == "command_timeout" else valve.command_timeout,
+                    p.value if p.name == "failsafe_flow" else valve.failsafe_flow,
+                )
+            elif p.name == "lockstep.step_timeout":
+                self.step_timeout = p.value
+        return accepted()
+
+    def _disturbance_at(self, t: float) -> float:
+        d, start = self._disturbance
+        return d if t >= start else 0.0
+
+    # -- time ------------------------------------------------------------------------
+    @property
+    def t(self) -> float:
+        return self.t_ns / NS_PER_S
+
+    def _stamp(self) -> TimeMsg:
+        return TimeMsg(sec=self.t_ns // NS_PER_S, nanosec=self.t_ns % NS_PER_S)
+
+    def _publish_clock(self) -> None:
+        self.pub_clock.publish(ClockMsg(clock=self._stamp()))
+
+    # -- the sample ------------------------------------------------------------------
+    def _publish_sample(self) -> None:
+        sample = self.process.sample(self.t)
+        self.pub_applied.publish(Float64(data=sample.applied_flow))
+        self.pub_level.publish(Float64(data=sample.measured_level))
+        self.pub_true_level.publish(Float64(data=sample.true_level))
+        self._publish_diagnostics()
+
+    def _publish_diagnostics(self) -> None:
+        p = self.process
+        level = DiagnosticStatus.WARN if (p.failsafe_active or self._last_warning) else DiagnosticStatus.OK
+        message = "fail-safe flow: no command" if p.failsafe_active else (self._last_warning or "ok")
+        status = diagnostic_status(
+            f"{self.get_fully_qualified_name()}", "conical tank (simulated)", level, message,
+            {"clock_mode": self.mode, "sim_time_s": self.t, "sample": self.k, "level_m": p.tank.h,
+             "inlet_flow_m3s": p.flow, "failsafe_active": p.failsafe_active,
+             "commands_clamped": p.commands_clamped, "commands_ignored": p.commands_ignored,
+             "spilled_volume_m3": p.tank.spilled_volume},
+        )
+        msg = diagnostic_array(self, status)
+        msg.header.stamp = self._stamp()
+        self.pub_diagnostics.publish(msg)
+        self._last_warning = ""
+
+    def _on_command(self, msg: Float64) -> None:
+        value = finite_float(msg.data)
+        reason = self.process.command(msg.data if value is None else value, self._command_time())
+        if reason:
+            self._last_warning = reason
+            self._warn(reason)
+        if self.mode == "lockstep" and self.running:
+            self.command_received = True
+            self._lockstep_advance()
+
+    def _command_time(self) -> float:
+        if self.mode == "realtime":
+            return max(time.monotonic() - self._wall_start, self.process.t)
+        return self.t
+
+    def _warn(self, text: str) -> None:
+        now = time.monotonic()
+        if now - self._warn_at >= 1.0:  # throttled: at most one warning a second
+            self._warn_at = now
+            self.get_logger().warning(text)
+
+    # -- realtime and accelerated ------------------------------------------------------
+    def _on_realtime_sample(self) -> None:
+        self.k += 1
+        self.t_ns = self.k * self.T_s_ns
+        if not self._check_stop():
+            self._publish_sample()
+
+    def _on_accelerated_tick(self) -> None:
+        next_sample = (self.k + 1) * self.T_s_ns
+        self.t_ns = min(self.t_ns + self.clock_step_ns, next_sample)
+        self._publish_clock()
+        if self.t_ns == next_sample:
+            self.k += 1
+            self._publish_sample()
+        self._check_stop()
+
+    # -- lockstep --------------------------------------------------------------------
+    def _connected(self) -> bool:
+        return self.sub_command.get_publisher_count() > 0 and self.pub_level.get_subscription_count() > 0
+
+    def _on_start(self, request, response):
+        if not self._connected():
+            response.success, response.message = False, "not connected: no controller or no estimator yet"
+        else:
+            response.success = self._lockstep_start()
+            response.message = "started" if response.success else "already running or finished"
+        return response
+
+    def _lockstep_start(self) -> bool:
+        if self.running or self.finished:
+            return False
+        self.running = True
+        self.get_logger().info("lockstep: started")
+        self._lockstep_begin_sample()
+        return True
+
+    def _lockstep_begin_sample(self) -> None:
+        self._publish_clock()
+        self._publish_sample()
+        self.command_received = False
+        self.waiting_since = time.monotonic()
+        self._clock_sent = self.waiting_since
+
+    def _lockstep_advance(self) -> None:
+        """The sample's command is in (or timed out): integrate to the next sample."""
+        self.k += 1
+        self.t_ns = self.k * self.T_s_ns
+        if self._check_stop():
+            return
+        self._lockstep_begin_sample()
+
+    def _check_stop(self) -> bool:
+        if self.stop_ns and self.t_ns >= self.stop_ns and not self.finished:
+            self.process.advance_to(self.t)
+            self.finished = True
+            self.running = False
+            self.get_logger().info(f"stop_time reached at t = {self.t} s after {self.k} samples")
+            raise SystemExit(0)
+        return self.finished
+
+    def _on_lockstep_watchdog(self) -> None:
+        if not self.running:
+            if self.autostart and not self.finished and self._connected():
+                self._lockstep_start()
+            return
+        now = time.monotonic()
+        if now - self.waiting_since > self.step_timeout:
+            self._warn(f"lockstep: no command within {self.step_timeout} s at t = {self.t} s; going on without it")
+            self._lockstep_advance()
+        elif now - self._clock_sent > CLOCK_REPEAT:
+            self._clock_sent = now
+            self._publish_clock()
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(PlantNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
