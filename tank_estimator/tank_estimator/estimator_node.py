@@ -31,7 +31,7 @@ from tank_estimator.filters import TUNING_NAMES, EstimatorTuning, make_filter
 from tank_plant.params import package_config, read_parameter_files
 from tank_plant.ros_interface import (
     APPLIED_FLOW_FIELD, DATA_QOS, DEFAULT_NAMESPACE, ESTIMATE_FIELDS, EVENT_QOS, LATCHED_QOS, ParameterSpec, Topics,
-    accepted, declare_parameters, declare_tank_parameters, diagnostic_array, diagnostic_status, finite_float, rejected, run_node,
+    accepted, declare_parameters, declare_tank_parameters, diagnostic_array, diagnostic_status, finite_float, publishers_matched, rejected, run_node,
 )
 
 #: The design model of each controller mode.
@@ -202,7 +202,7 @@ class EstimatorNode(Node):
              "disturbance_estimate_m3s": active.disturbance, "estimate_age_s": age, "stale": stale,
              "measurements": self.measurements, "rejected_measurements": self.rejected_measurements,
              "rejected_inlet_flows": self.rejected_flows,
-             "inputs_connected": all(s.get_publisher_count() > 0 for s in self.inputs)},
+             "inputs_connected": all(s.get_publisher_count() > 0 for s in self.inputs) and publishers_matched(self)},
         )
         self.pub_diagnostics.publish(diagnostic_array(self, status))
         self._last_problem = ""

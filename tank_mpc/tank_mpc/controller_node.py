@@ -42,7 +42,7 @@ from tank_plant.model import steady_state_flow
 from tank_plant.params import package_config, read_parameter_files
 from tank_plant.ros_interface import (
     APPLIED_FLOW_FIELD, DATA_QOS, DEFAULT_NAMESPACE, ESTIMATE_FIELDS, EVENT_QOS, LATCHED_QOS, ParameterSpec, Topics,
-    accepted, check_choices, declare_parameters, declare_tank_parameters, diagnostic_array, diagnostic_status, finite_float, rejected, run_node,
+    accepted, check_choices, declare_parameters, declare_tank_parameters, diagnostic_array, diagnostic_status, finite_float, publishers_matched, rejected, run_node,
 )
 
 MODES = ("nmpc", "lmpc")
@@ -299,7 +299,8 @@ class ControllerNode(Node):
         if self.samples == 0:
             self._publish_status(DiagnosticStatus.WARN, "waiting for the first state estimate",
                                  {"mode": self.mode, "reference_source": self.reference_source,
-                                  "estimate_connected": self.sub_estimate.get_publisher_count() > 0})
+                                  "estimate_connected": self.sub_estimate.get_publisher_count() > 0
+                                  and publishers_matched(self)})
 
     def _publish_prediction(self, solution: MPCSolution) -> None:
         msg = JointTrajectory()

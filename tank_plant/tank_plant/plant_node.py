@@ -34,7 +34,7 @@ from tank_plant.params import package_config, read_parameter_files
 from tank_plant.process import PlantProcess, ValveSettings
 from tank_plant.ros_interface import (
     DATA_QOS, DEFAULT_NAMESPACE, EVENT_QOS, ParameterSpec, Topics, accepted, check_choices, declare_parameters,
-    declare_tank_parameters,
+    declare_tank_parameters, publishers_matched,
     diagnostic_array, diagnostic_status, finite_float, rejected, run_node,
 )
 
@@ -222,7 +222,8 @@ class PlantNode(Node):
 
     # -- lockstep --------------------------------------------------------------------
     def _connected(self) -> bool:
-        return self.sub_command.get_publisher_count() > 0 and self.pub_level.get_subscription_count() > 0
+        return (self.sub_command.get_publisher_count() > 0 and self.pub_level.get_subscription_count() > 0
+                and publishers_matched(self))
 
     def _on_start(self, request, response):
         if not self._connected():

@@ -166,6 +166,12 @@ def check_choices(specs: Iterable[ParameterSpec], name: str, value: Any) -> str 
     return None
 
 
+def publishers_matched(node: Node) -> bool:
+    """Every publisher of ``node`` is matched with every subscription of its topic that
+    the node has discovered, so nothing it publishes now is lost to a late match."""
+    return all(p.get_subscription_count() >= node.count_subscribers(p.topic_name) for p in node.publishers)
+
+
 def rejected(reason: str) -> SetParametersResult:
     return SetParametersResult(successful=False, reason=reason)
 
