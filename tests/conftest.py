@@ -53,3 +53,11 @@ def colcon_install(tmp_path_factory) -> ColconInstall:
     env['PYTHONPATH'] = prepend('PYTHONPATH', site)
     env['PATH'] = prepend('PATH', [str(Path(sys.prefix) / 'bin')])
     return ColconInstall(install_base, env)
+
+
+@pytest.fixture
+def ros_env(tmp_path):
+    """A fresh ROS domain for the test: the environment for its child processes."""
+    from ros_harness import next_domain_id, ros_environment
+
+    return ros_environment(next_domain_id())
