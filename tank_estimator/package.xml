@@ -3,7 +3,7 @@
 <package format="3">
   <name>tank_estimator</name>
   <version>0.1.0</version>
-  <description>State estimator (Kalman filter) node for the tank plant.</description>
+  <description>Offset-free estimation of level and inflow disturbance (EKF for the nonlinear, KF for the linear design model) and its node.</description>
   <maintainer email="maintainers@example.org">Tank MPC maintainers</maintainer>
   <license>Apache-2.0</license>
 
@@ -17,6 +17,9 @@
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>tank_plant</exec_depend>
+
+  <!-- From pip (no rosdep key): the model is written once for floats and CasADi symbols. -->
+  <exec_depend>casadi</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

@@ -17,7 +17,7 @@ setup(
     zip_safe=True,
     maintainer='Tank MPC maintainers',
     maintainer_email='maintainers@example.org',
-    description='State estimator (Kalman filter) node for the tank plant.',
+    description='Offset-free estimation of level and inflow disturbance (EKF for the nonlinear, KF for the linear design model) and its node.',
     license='Apache-2.0',
     entry_points={
         'console_scripts': [

@@ -3,7 +3,7 @@
 <package format="3">
   <name>tank_mpc</name>
   <version>0.1.0</version>
-  <description>Model predictive controller node for the tank plant (CasADi / OSQP).</description>
+  <description>Nonlinear (CasADi) and linear (OSQP) MPC of the conical tank level and the controller node.</description>
   <maintainer email="maintainers@example.org">Tank MPC maintainers</maintainer>
   <license>Apache-2.0</license>
 

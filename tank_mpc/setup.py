@@ -17,7 +17,7 @@ setup(
     zip_safe=True,
     maintainer='Tank MPC maintainers',
     maintainer_email='maintainers@example.org',
-    description='Model predictive controller node for the tank plant (CasADi / OSQP).',
+    description='Nonlinear (CasADi) and linear (OSQP) MPC of the conical tank level and the controller node.',
     license='Apache-2.0',
     entry_points={
         'console_scripts': [

@@ -3,11 +3,13 @@
 <package format="3">
   <name>tank_plant</name>
   <version>0.1.0</version>
-  <description>Simulated two-tank (quadruple-tank style) process plant node publishing level measurements.</description>
+  <description>The conical liquid storage tank: its model and parameters (pure Python) and the simulated plant node.</description>
   <maintainer email="maintainers@example.org">Tank MPC maintainers</maintainer>
   <license>Apache-2.0</license>
 
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
@@ -17,6 +19,9 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+
+  <!-- From pip (no rosdep key): the model is written once for floats and CasADi symbols. -->
+  <exec_depend>casadi</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

@@ -17,7 +17,7 @@ setup(
     zip_safe=True,
     maintainer='Tank MPC maintainers',
     maintainer_email='maintainers@example.org',
-    description='Simulated two-tank (quadruple-tank style) process plant node publishing level measurements.',
+    description='The conical liquid storage tank: its model and parameters (pure Python) and the simulated plant node.',
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
