@@ -209,29 +209,37 @@ def _format(value: Any) -> str:
 
 
 def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
-    """Create the node and spin it until Ctrl-C, SIGTERM or shutdown.
+    """Create the node and spin it until Ctrl-C, SIGTERM or shutdown (see :func:`run_nodes`)."""
+    return run_nodes([factory], args)
+
+
+def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = None) -> int:
+    """Create the nodes, compose them in one executor, spin until Ctrl-C, SIGTERM or shutdown.
 
     Spins with a short timeout so that a signal always ends the loop. A node that
-    cannot start (e.g. a bad parameter file) logs why and returns 2."""
+    cannot start (e.g. a bad parameter file) logs why and the function returns 2."""
+    factories = list(factories)
     rclpy.init(args=args)
-    node = None
+    nodes: list[Node] = []
     code = 0
     try:
-        node = factory()
+        for factory in factories:
+            nodes.append(factory())
         executor = SingleThreadedExecutor()
-        executor.add_node(node)
+        for node in nodes:
+            executor.add_node(node)
         while rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except Exception as exc:  # noqa: BLE001 - report why the node could not run, then fail
-        if node is None:
+    except Exception as exc:  # noqa: BLE001 - report why a node could not start, then fail
+        if len(nodes) < len(factories):
             print(f"[FATAL] cannot start: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
             code = 2
         else:
             raise
     finally:
-        if node is not None:
+        for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown()
     return code
