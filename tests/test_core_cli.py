@@ -1,0 +1,71 @@
+"""Core: the offline ``simulate`` command line (no ROS)."""
+import csv
+
+import numpy as np
+import pytest
+
+from tank_bringup_scripts import simulate
+
+HEADER = 't_s,reference_m,level_m,level_estimate_m,disturbance_estimate_m3s,inlet_flow_m3s,solve_time_s'
+PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
+
+
+def read_rows(path):
+    with open(path, newline='') as handle:
+        return [[float(v) for v in row] for row in list(csv.reader(handle))[1:]]
+
+
+def test_csv(tmp_path, capsys):
+    path = tmp_path / 'out.csv'
+    assert simulate.main(['--mode', 'lmpc', '--csv', str(path), '--duration', '40']) == 0
+    lines = path.read_text().splitlines()
+    assert lines[0] == HEADER
+    rows = np.array(read_rows(path))
+    assert rows.shape == (20, 7)
+    assert np.array_equal(rows[:, 0], np.arange(20) * 2.0)  # t = k*T_s
+    assert np.all(rows[:, 1] == 0.4)  # before the step at 50 s
+    assert rows[0, 2] == 0.4
+    assert np.all((rows[:, 5] >= 0.0) & (rows[:, 5] <= 0.1))
+    assert np.all(rows[:, 6] >= 0.0)
+    assert 'IAE' in capsys.readouterr().out  # the metrics table
+
+
+def test_png(tmp_path):
+    path = tmp_path / 'figure.png'
+    assert simulate.main(['--mode', 'nmpc', '--png', str(path), '--duration', '40']) == 0
+    data = path.read_bytes()
+    assert data[:8] == PNG_SIGNATURE
+    assert len(data) > 1000
+
+
+def test_scenario_overrides(tmp_path):
+    path = tmp_path / 'out.csv'
+    argv = ['--mode', 'nmpc', '--csv', str(path), '--duration', '60', '--step-times', '20',
+            '--levels', '0.4', '0.6', '--disturbance', '0.002', '--horizon', '8', '--q-u', '50']
+    assert simulate.main(argv) == 0
+    rows = np.array(read_rows(path))
+    assert rows.shape == (30, 7)
+    assert np.array_equal(rows[:, 1], np.where(rows[:, 0] >= 20.0, 0.6, 0.4))
+
+
+def test_params_file_override(tmp_path):
+    override = tmp_path / 'override.yaml'
+    override.write_text('/**:\n  ros__parameters:\n    sample_time: 1.0\n    scenario:\n      duration: 10.0\n')
+    path = tmp_path / 'out.csv'
+    assert simulate.main(['--mode', 'lmpc', '--csv', str(path), '--params-file', str(override)]) == 0
+    rows = np.array(read_rows(path))
+    assert np.array_equal(rows[:, 0], np.arange(10) * 1.0)
+
+
+@pytest.mark.parametrize('argv', [
+    ['--step-times', '20', '--levels', '0.4'],  # one level too few
+    ['--initial-level', '2.5'],
+    ['--mode', 'pid'],
+    ['--horizon', '0'],
+])
+def test_bad_arguments_exit_with_usage_error(tmp_path, argv, capsys):
+    with pytest.raises(SystemExit) as info:
+        simulate.main(['--csv', str(tmp_path / 'x.csv'), '--duration', '4', *argv])
+    assert info.value.code == 2
+    assert 'error' in capsys.readouterr().err
+    assert not (tmp_path / 'x.csv').exists()

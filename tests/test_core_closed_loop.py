@@ -1,0 +1,224 @@
+"""Core: the offline closed loop reproduces the paper (SPEC section 5), is offset-free
+(SPEC section 4) and NMPC ~ LMPC near the linearisation point."""
+import math
+
+import numpy as np
+import pytest
+
+from tank_bringup_scripts.closed_loop import CSV_COLUMNS, ClosedLoopResult, run_closed_loop
+from tank_bringup_scripts.metrics import compute_metrics
+from tank_bringup_scripts.scenario import paper_scenario
+from tank_estimator.filters import load_estimator_tuning
+from tank_mpc.reference import ReferenceProfile
+from tank_mpc.settings import load_mpc_settings
+from tank_plant.model import load_tank_parameters
+
+MODES = ('nmpc', 'lmpc')
+RATE_TOL = 1e-9
+K_UP, K_DOWN = 25, 150  # reference steps at 50 s and 300 s
+K_FIRST_UP, K_FIRST_DOWN = K_UP - 9, K_DOWN - 9  # first samples whose preview sees a step
+
+
+@pytest.fixture(scope='module')
+def config():
+    return load_tank_parameters(), load_mpc_settings(), load_estimator_tuning()
+
+
+@pytest.fixture(scope='module')
+def paper(config):
+    """The paper's scenario, each controller run once for the module."""
+    params, settings, tuning = config
+    scenario = paper_scenario()
+    return {mode: run_closed_loop(mode, scenario, params, settings, tuning) for mode in MODES}
+
+
+@pytest.fixture(scope='module')
+def metrics(config, paper):
+    params, settings, _ = config
+    return {mode: compute_metrics(r.t, r.reference, r.level, r.inlet_flow, r.solve_time, params, settings,
+                                  r.initial_flow) for mode, r in paper.items()}
+
+
+def rates(result):
+    return np.diff(np.concatenate(([result.initial_flow], result.inlet_flow)))
+
+
+def longest_run(mask):
+    best = run = 0
+    for m in mask:
+        run = run + 1 if m else 0
+        best = max(best, run)
+    return best
+
+
+# -- the paper's scenario -------------------------------------------------------------
+
+def test_paper_scenario_definition(config):
+    params, _, _ = config
+    s = paper_scenario()
+    assert s.initial_level == 0.4 and s.duration == 400.0 and s.samples(params) == 200
+    assert s.reference.times == [0.0, 50.0, 300.0] and s.reference.levels == [0.4, 1.6, 0.4]
+    assert s.flow0(params) == pytest.approx(params.q_L, rel=1e-15)
+    assert s.disturbance == 0.0 and s.noise_std == 0.0
+
+
+@pytest.mark.parametrize('mode', MODES)
+def test_paper_samples(config, paper, mode):
+    params, _, _ = config
+    r = paper[mode]
+    assert len(r.t) == 200
+    assert np.array_equal(r.t, np.arange(200) * params.T_s)
+    assert r.level[0] == 0.4 and r.initial_flow == pytest.approx(params.q_L, rel=1e-15)
+    expected_reference = np.where((r.t >= 50.0) & (r.t < 300.0), 1.6, 0.4)
+    assert np.array_equal(r.reference, expected_reference)
+
+
+@pytest.mark.parametrize('mode', MODES)
+def test_paper_all_samples_solved(paper, mode):
+    r = paper[mode]
+    assert r.success.dtype == bool and r.success.shape == (200,)
+    assert r.success.all(), [(k, s) for k, s in enumerate(r.status) if s != 'optimal']
+    assert set(r.status) == {'optimal'}
+
+
+@pytest.mark.parametrize('mode', MODES)
+def test_paper_constraints(config, paper, metrics, mode):
+    params, settings, _ = config
+    r = paper[mode]
+    u, h = r.inlet_flow, r.level
+    assert np.all(np.isfinite(u)) and np.all(np.isfinite(h))
+    assert np.all(u >= 0.0) and np.all(u <= 0.1)
+    assert np.all(np.abs(rates(r)) <= 0.01 + RATE_TOL)
+    assert np.all(h >= 0.0) and np.all(h <= 2.0)
+    assert metrics[mode].violations == 0
+
+
+@pytest.mark.parametrize('mode', MODES)
+def test_paper_acts_nine_samples_ahead_of_the_step_up(paper, mode):
+    r = paper[mode]
+    u = r.inlet_flow
+    assert np.all(np.abs(u[:K_FIRST_UP] - r.initial_flow) <= 1e-12), u[:K_FIRST_UP] - r.initial_flow
+    assert abs(u[K_FIRST_UP] - u[K_FIRST_UP - 1]) > 1e-4
+    assert K_FIRST_UP * 2.0 == 50.0 - 18.0
+
+
+@pytest.mark.parametrize('mode', MODES)
+def test_paper_acts_nine_samples_ahead_of_the_step_down(paper, mode):
+    u = paper[mode].inlet_flow
+    du = np.diff(u)  # du[k-1] = u[k] - u[k-1]
+    # On the 1.6 m plateau the flow has settled: the ten moves before k = 141 are tiny...
+    assert np.all(np.abs(du[K_FIRST_DOWN - 11:K_FIRST_DOWN - 1]) < 1e-4)
+    # ...and at k = 141 (18 s before the step at 300 s) the flow clearly moves.
+    assert abs(u[K_FIRST_DOWN] - u[K_FIRST_DOWN - 1]) > 1e-3
+
+
+@pytest.mark.parametrize('mode', MODES)
+def test_paper_step_down_is_the_cause_of_the_move_at_141(config, paper, mode):
+    """Counterfactual: without the step down the inputs are identical up to k = 140
+    and differ from k = 141 on, so the move at 141 comes from the preview of the step."""
+    params, settings, tuning = config
+    no_down = paper_scenario().with_overrides(reference=ReferenceProfile([0.0, 50.0], [0.4, 1.6]))
+    r = run_closed_loop(mode, no_down, params, settings, tuning)
+    u = paper[mode].inlet_flow
+    np.testing.assert_allclose(r.inlet_flow[:K_FIRST_DOWN], u[:K_FIRST_DOWN], rtol=0.0, atol=1e-12)
+    assert abs(r.inlet_flow[K_FIRST_DOWN] - u[K_FIRST_DOWN]) > 1e-3
+
+
+@pytest.mark.parametrize('mode', MODES)
+def test_paper_moves_at_the_rate_limit(paper, mode):
+    d = rates(paper[mode])
+    up = np.abs(d[K_FIRST_UP:K_UP + 10] - 0.01) <= 1e-12
+    down = np.abs(d[K_FIRST_DOWN:K_DOWN + 10] + 0.01) <= 1e-12
+    assert longest_run(up) >= 4, d[K_FIRST_UP:K_UP + 10]
+    assert longest_run(down) >= 8, d[K_FIRST_DOWN:K_DOWN + 10]
+
+
+@pytest.mark.parametrize('mode', MODES)
+def test_paper_saturates_at_q_max_while_filling(paper, mode):
+    r = paper[mode]
+    at_max = np.abs(r.inlet_flow - 0.1) <= 1e-12
+    assert not at_max[:K_FIRST_UP].any() and not at_max[K_DOWN:].any()
+    assert longest_run(at_max[K_FIRST_UP:K_DOWN]) >= 40  # NMPC 55 samples, LMPC 57 (from k = 22)
+    k = np.flatnonzero(at_max)
+    assert np.all(np.diff(r.level[k[0]:k[-1] + 2]) > 0.0)  # filling throughout
+    # The lower bound is reached (q_min = 0) while draining after the step down.
+    assert np.any(r.inlet_flow[K_DOWN:] == 0.0)
+
+
+def test_nmpc_settles_at_exact_steady_state_flows(config, paper):
+    params, _, _ = config
+    u = paper['nmpc'].inlet_flow
+    assert abs(u[K_FIRST_DOWN - 1] - params.k_v * math.sqrt(1.6)) < 1e-4  # k = 140
+    assert abs(u[-1] - params.k_v * math.sqrt(0.4)) < 1e-4  # k = 199
+    assert abs(u[K_FIRST_DOWN - 1] - 0.094868) < 1e-4 and abs(u[-1] - 0.047434) < 1e-4
+    level = paper['nmpc'].level
+    assert abs(level[K_FIRST_DOWN - 1] - 1.6) < 1e-4 and abs(level[-1] - 0.4) < 1e-4
+
+
+def test_lmpc_undershoots_more_than_nmpc_on_the_step_down(paper, metrics):
+    lowest = {mode: float(np.min(paper[mode].level[K_DOWN:])) for mode in MODES}
+    assert lowest['lmpc'] <= lowest['nmpc'] - 0.02, lowest  # measured 0.316 vs 0.372 m
+    for mode in MODES:
+        assert metrics[mode].lowest_level_after_step_down == pytest.approx(lowest[mode], abs=1e-15)
+    assert metrics['lmpc'].undershoot >= metrics['nmpc'].undershoot + 0.02
+
+
+def test_nmpc_tracks_better(config, paper, metrics):
+    params, _, _ = config
+    iae = {mode: float(np.sum(np.abs(paper[mode].reference - paper[mode].level)) * params.T_s) for mode in MODES}
+    assert iae['nmpc'] < iae['lmpc'], iae  # measured 40.7 vs 42.9 m s
+    for mode in MODES:
+        assert metrics[mode].iae == pytest.approx(iae[mode], rel=1e-12)
+
+
+def test_csv_round_trip(tmp_path, paper):
+    r = paper['nmpc']
+    path = tmp_path / 'nmpc.csv'
+    r.write_csv(path)
+    assert path.read_text().splitlines()[0] == ','.join(CSV_COLUMNS)
+    back = ClosedLoopResult.read_csv(path, mode='nmpc')
+    for a, b in zip(r.columns(), back.columns()):
+        assert np.array_equal(a, b)  # repr(float) round-trips exactly
+
+
+# -- offset-free ------------------------------------------------------------------------
+
+D_TRUE = -0.005
+
+
+@pytest.fixture(scope='module')
+def offset_free(config):
+    params, settings, tuning = config
+    scenario = paper_scenario().with_overrides(
+        reference=ReferenceProfile.constant(0.8), duration=600.0, disturbance=D_TRUE, disturbance_start=0.0)
+    return {mode: run_closed_loop(mode, scenario, params, settings, tuning) for mode in MODES}
+
+
+@pytest.mark.parametrize('mode', MODES)
+def test_offset_free_with_constant_inflow_disturbance(offset_free, mode):
+    r = offset_free[mode]
+    assert r.level[0] == 0.4 and np.all(r.reference == 0.8)
+    assert r.success.all()
+    last = r.t >= 400.0  # the last 200 s
+    assert np.all(np.abs(r.level[last] - 0.8) < 1e-3), np.max(np.abs(r.level[last] - 0.8))
+    assert abs(r.level[-1] - 0.8) < 1e-4
+    # At rest, the applied flow balances the valve and the disturbance.
+    assert r.inlet_flow[-1] + D_TRUE == pytest.approx(0.075 * math.sqrt(r.level[-1]), abs=1e-5)
+
+
+def test_ekf_disturbance_estimate_converges(offset_free):
+    d_hat = offset_free['nmpc'].disturbance_estimate
+    assert d_hat[-1] == pytest.approx(D_TRUE, abs=1e-6)
+    assert np.all(np.abs(d_hat[-50:] - D_TRUE) < 1e-5)
+
+
+# -- near the linearisation point -------------------------------------------------------
+
+def test_nmpc_and_lmpc_agree_near_linearisation_point(config):
+    params, settings, tuning = config
+    scenario = paper_scenario().with_overrides(reference=ReferenceProfile([0.0, 50.0], [0.40, 0.42]),
+                                               duration=200.0)
+    un, ul = (run_closed_loop(mode, scenario, params, settings, tuning).inlet_flow for mode in MODES)
+    move = float(np.max(np.abs(un - params.q_L)))
+    assert move > 1e-3  # the flow did move (about 2.2e-3 m^3/s)
+    assert np.max(np.abs(un - ul)) <= 0.05 * move  # measured 2.5 % of the move

@@ -1,0 +1,172 @@
+"""Core: property tests of both controllers on random data (hypothesis, derandomised).
+
+Whatever the level estimate, previous input, disturbance estimate and reference,
+NMPC and LMPC return a finite flow within the input bounds and the rate bounds
+(SPEC section 3), and the NMPC's SQP agrees with a tightly converged IPOPT.
+"""
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from tank_mpc.lmpc import LMPC
+from tank_mpc.nmpc import NMPC
+from tank_mpc.settings import MPCSolution, load_mpc_settings
+from tank_plant.model import load_tank_parameters
+
+PARAMS = load_tank_parameters()
+SETTINGS = load_mpc_settings()
+N = SETTINGS.N
+RATE_TOL = 1e-9
+
+PROPERTY = settings(max_examples=500, deadline=None, derandomize=True, database=None,
+                    suppress_health_check=[HealthCheck.too_slow])
+
+levels = st.floats(0.0, 2.0, allow_nan=False, allow_infinity=False)
+flows = st.floats(0.0, 0.1, allow_nan=False, allow_infinity=False)
+disturbances = st.floats(-0.05, 0.05, allow_nan=False, allow_infinity=False)
+references = st.one_of(levels, st.lists(levels, min_size=N, max_size=N).map(np.array))
+
+
+@pytest.fixture(scope='module')
+def nmpc():
+    return NMPC(PARAMS, SETTINGS)
+
+
+@pytest.fixture(scope='module')
+def lmpc():
+    return LMPC(PARAMS, SETTINGS)
+
+
+@pytest.fixture(scope='module')
+def ipopt():
+    return NMPC(PARAMS, SETTINGS.replace(nmpc_tol=1e-12, nmpc_max_iter=3000), solver='ipopt')
+
+
+def check_admissible(sol: MPCSolution, u_prev: float) -> None:
+    assert isinstance(sol, MPCSolution)
+    assert math.isfinite(sol.u), sol
+    assert PARAMS.q_min <= sol.u <= PARAMS.q_max, sol
+    assert abs(sol.u - u_prev) <= 0.01 + RATE_TOL, (sol.u, u_prev)
+    assert SETTINGS.dq_min - RATE_TOL <= sol.u - u_prev <= SETTINGS.dq_max + RATE_TOL
+    # The predicted trajectories are finite too (no NaN from sqrt of a negative level).
+    assert sol.inputs.shape == (N,) and np.all(np.isfinite(sol.inputs))
+    assert sol.levels.shape == (N + 1,) and np.all(np.isfinite(sol.levels))
+    # The plan's first move is the applied one, up to the clipping of solver round-off.
+    assert sol.inputs[0] == pytest.approx(sol.u, abs=1e-6) or not sol.success
+
+
+@PROPERTY
+@given(x0=levels, u_prev=flows, d=disturbances, reference=references)
+def test_nmpc_returns_admissible_flow(nmpc, x0, u_prev, d, reference):
+    nmpc.reset()
+    check_admissible(nmpc.solve(x0, u_prev, d, reference), u_prev)
+
+
+@PROPERTY
+@given(x0=levels, u_prev=flows, d=disturbances, reference=references)
+def test_lmpc_returns_admissible_flow(lmpc, x0, u_prev, d, reference):
+    lmpc.reset()
+    sol = lmpc.solve(x0, u_prev, d, reference)
+    check_admissible(sol, u_prev)
+    assert sol.success, sol  # a convex QP with soft level bounds is always feasible
+
+
+@PROPERTY
+@given(x0=levels, u_prev=flows, d=disturbances, reference=references)
+def test_controllers_admissible_without_reset(nmpc, lmpc, x0, u_prev, d, reference):
+    """Warm-started from an unrelated previous problem (as after a jump of the data)."""
+    for controller in (nmpc, lmpc):
+        check_admissible(controller.solve(x0, u_prev, d, reference), u_prev)
+
+
+def compare_with_ipopt(nmpc, ipopt, level_strategy, reference_strategy, max_examples):
+    """Solve the same random problems, from a cold start, with the SQP and with IPOPT."""
+    outcomes = []
+
+    @settings(max_examples=max_examples, deadline=None, derandomize=True, database=None,
+              suppress_health_check=[HealthCheck.too_slow])
+    @given(x0=level_strategy, u_prev=flows, d=disturbances, reference=reference_strategy)
+    def compare(x0, u_prev, d, reference):
+        nmpc.reset()
+        ipopt.reset()
+        a = nmpc.solve(x0, u_prev, d, reference)
+        b = ipopt.solve(x0, u_prev, d, reference)
+        check_admissible(a, u_prev)
+        check_admissible(b, u_prev)
+        outcomes.append(((x0, u_prev, d, np.round(reference, 4).tolist()), a, b))
+
+    compare()
+    both = [(data, a, b) for data, a, b in outcomes if a.success and b.success]
+    mismatches = [f'x0={data[0]!r} u_prev={data[1]!r} d={data[2]!r} r={data[3]}: sqp u={a.u:.8g} '
+                  f'(cost {a.cost:.6g}), ipopt u={b.u:.8g} (cost {b.cost:.6g})'
+                  for data, a, b in both if abs(a.u - b.u) > 1e-6]
+    sqp_ok = sum(1 for _, a, _ in outcomes if a.success)
+    return outcomes, both, mismatches, sqp_ok
+
+
+def test_nmpc_first_move_equals_ipopt(nmpc, ipopt):
+    """Whole domain of the other property tests: x0, r in [0, 2], u_prev in [0, 0.1], d in [-0.05, 0.05]."""
+    outcomes, both, mismatches, sqp_ok = compare_with_ipopt(nmpc, ipopt, levels, references, 250)
+    assert len(both) >= 100, (len(both), len(outcomes))
+    # The SQP solves nearly every problem from a cold start. (It used to fail on every later
+    # problem once one QP had failed, as qpOASES kept its broken hot-start state.)
+    assert sqp_ok >= 0.85 * len(outcomes), (sqp_ok, len(outcomes))
+    # Where the tank is (nearly) empty and the reference too, the Euler NLP has several
+    # local minima (the model is unstable below 5.6 mm) and both solvers return a KKT
+    # point; the first moves then agree only to ~1e-4. Everywhere else they agree to 1e-6.
+    near_empty = [m for (data, a, b), m in zip(
+        [(d, a, b) for d, a, b in both if abs(a.u - b.u) > 1e-6], mismatches)
+        if min(data[0], min(np.atleast_1d(data[3]))) < 0.1]
+    elsewhere = [m for m in mismatches if m not in near_empty]
+    assert not elsewhere, f'{len(elsewhere)} of {len(both)} differ by > 1e-6 away from empty:\n' + '\n'.join(elsewhere)
+    assert len(near_empty) <= 0.03 * len(both), '\n'.join(near_empty)
+
+
+def test_nmpc_first_move_equals_ipopt_away_from_empty(nmpc, ipopt):
+    """Levels and references of at least 10 cm: the predictions stay clear of the nearly
+    empty tank, where the Euler model with T_s = 2 s is unstable (|1 + a(h)*T_s| > 1 for
+    h < 5.6 mm) and the NLP has several local minima."""
+    high = st.floats(0.1, 2.0, allow_nan=False)
+    high_references = st.one_of(high, st.lists(high, min_size=N, max_size=N).map(np.array))
+    outcomes, both, mismatches, sqp_ok = compare_with_ipopt(nmpc, ipopt, high, high_references, 250)
+    assert len(both) >= 0.98 * len(outcomes), (len(both), len(outcomes))
+    assert not mismatches, f'{len(mismatches)} of {len(both)} differ by > 1e-6:\n' + '\n'.join(mismatches)
+
+
+def test_reset_forgets_everything(nmpc):
+    """After reset() the controller answers like a freshly built one, whatever came before."""
+    rng = np.random.default_rng(5)
+    for _ in range(30):
+        x0, u_prev, d = rng.uniform(0, 2), rng.uniform(0, 0.1), rng.uniform(-0.05, 0.05)
+        r = rng.uniform(0, 2, N)
+        nmpc.solve(x0, u_prev, d, r)  # leave some state behind
+        nmpc.reset()
+        x0, u_prev, d = rng.uniform(0, 2), rng.uniform(0, 0.1), rng.uniform(-0.05, 0.05)
+        r = rng.uniform(0, 2, N)
+        a = nmpc.solve(x0, u_prev, d, r)
+        b = NMPC(PARAMS, SETTINGS).solve(x0, u_prev, d, r)
+        assert (a.success, a.status) == (b.success, b.status)
+        assert a.u == pytest.approx(b.u, abs=1e-12)
+
+
+@pytest.mark.parametrize('controller', ['nmpc', 'lmpc'])
+@pytest.mark.parametrize('bad', [dict(x0=math.nan), dict(u_prev=math.inf), dict(d=math.nan),
+                                 dict(reference=[0.4] * (N - 1)), dict(reference=[math.nan] * N)])
+def test_bad_data_rejected(request, controller, bad):
+    c = request.getfixturevalue(controller)
+    data = {**dict(x0=0.4, u_prev=PARAMS.q_L, d=0.0, reference=0.4), **bad}
+    with pytest.raises(ValueError):
+        c.solve(data['x0'], data['u_prev'], data['d'], data['reference'])
+
+
+@pytest.mark.parametrize('controller', ['nmpc', 'lmpc'])
+def test_at_rest_at_a_steady_state(request, controller):
+    """Already at the reference with its steady flow: hold the flow."""
+    c = request.getfixturevalue(controller)
+    c.reset()
+    h = PARAMS.h_L
+    sol = c.solve(h, PARAMS.q_L, 0.0, h)
+    assert sol.success and sol.u == pytest.approx(PARAMS.q_L, abs=1e-7)
