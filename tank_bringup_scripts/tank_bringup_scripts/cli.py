@@ -42,6 +42,15 @@ def add_configuration_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--q-u", type=float, help="input-rate weight Q_u")
 
 
+def parse_configuration(parser: argparse.ArgumentParser, argv: list[str] | None) -> tuple[argparse.Namespace, Configuration]:
+    """Parse the command line and load the configuration; a bad value exits with its reason."""
+    args = parser.parse_args(argv)
+    try:
+        return args, load_configuration(args)
+    except ValueError as exc:
+        parser.error(str(exc))
+
+
 def configuration_files(extra: list[str]) -> dict[str, list[str]]:
     return {
         "tank": [default_tank_file(), *extra],

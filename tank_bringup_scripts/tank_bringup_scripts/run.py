@@ -26,7 +26,7 @@ from pathlib import Path
 
 import yaml
 
-from tank_bringup_scripts.cli import add_configuration_arguments, configuration_files, load_configuration
+from tank_bringup_scripts.cli import add_configuration_arguments, configuration_files, parse_configuration
 from tank_bringup_scripts.closed_loop import MODES
 
 CLOCK_MODES = ("lockstep", "realtime", "accelerated")
@@ -163,11 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        config = load_configuration(args)
-    except ValueError as exc:
-        parser.error(str(exc))
+    args, config = parse_configuration(parser, argv)
     if args.csv and not args.bag:
         parser.error("--csv needs --bag (the samples are read back from the bag)")
     if args.bag and args.bag.exists():

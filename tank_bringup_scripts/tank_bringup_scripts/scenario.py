@@ -4,11 +4,12 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass, replace
+from collections.abc import Mapping
 from typing import Any
 
 from tank_mpc.reference import ReferenceProfile
 from tank_plant.model import TankParameters, steady_state_flow
-from tank_plant.params import ParameterFileError, package_config, read_parameter_files, require
+from tank_plant.params import load_config, require
 
 
 @dataclass(frozen=True)
@@ -48,25 +49,21 @@ class Scenario:
         return replace(self, **{k: v for k, v in changes.items() if v is not None})
 
 
+def scenario_from_mapping(values: Mapping[str, Any], source: str = "parameters") -> Scenario:
+    return Scenario(
+        initial_level=require(values, "scenario.initial_level", float, source),
+        reference=ReferenceProfile(require(values, "scenario.reference_times", list, source),
+                                   require(values, "scenario.reference_levels", list, source)),
+        duration=require(values, "scenario.duration", float, source),
+        disturbance=require(values, "scenario.disturbance", float, source),
+        disturbance_start=require(values, "scenario.disturbance_start", float, source),
+        noise_std=require(values, "scenario.noise_std", float, source),
+        seed=require(values, "scenario.seed", int, source),
+    )
+
+
 def load_scenario(*paths: str | os.PathLike[str]) -> Scenario:
-    files = [str(p) for p in paths] or [str(package_config("tank_bringup_scripts", "scenario.yaml"))]
-    values = read_parameter_files(files)
-    source = ", ".join(files)
-    try:
-        return Scenario(
-            initial_level=require(values, "scenario.initial_level", float, source),
-            reference=ReferenceProfile(require(values, "scenario.reference_times", list, source),
-                                       require(values, "scenario.reference_levels", list, source)),
-            duration=require(values, "scenario.duration", float, source),
-            disturbance=require(values, "scenario.disturbance", float, source),
-            disturbance_start=require(values, "scenario.disturbance_start", float, source),
-            noise_std=require(values, "scenario.noise_std", float, source),
-            seed=require(values, "scenario.seed", int, source),
-        )
-    except ParameterFileError:
-        raise
-    except ValueError as exc:
-        raise ParameterFileError(f"{source}: {exc}") from exc
+    return load_config(scenario_from_mapping, "tank_bringup_scripts", "scenario.yaml", paths)
 
 
 def paper_scenario() -> Scenario:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from tank_bringup_scripts.cli import add_configuration_arguments, load_configuration
+from tank_bringup_scripts.cli import add_configuration_arguments, parse_configuration
 from tank_bringup_scripts.closed_loop import MODES, run_closed_loop
 from tank_bringup_scripts.metrics import compute_metrics, metrics_table
 from tank_bringup_scripts.plotting import plot_results
@@ -27,11 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        config = load_configuration(args)
-    except ValueError as exc:
-        parser.error(str(exc))
+    args, config = parse_configuration(parser, argv)
     result = run_closed_loop(args.mode, config.scenario, config.params, config.settings, config.tuning,
                              nmpc_solver=args.nmpc_solver)
     if args.csv:

@@ -27,7 +27,7 @@ import casadi as ca
 import numpy as np
 
 from tank_plant.model import LinearModel, TankParameters, euler_step, linearise
-from tank_plant.params import ParameterFileError, package_config, read_parameter_files, require
+from tank_plant.params import load_config, require
 
 TUNING_NAMES = {
     "q_h": "estimator.process_noise_level",
@@ -84,13 +84,7 @@ class EstimatorTuning:
 
 
 def load_estimator_tuning(*paths: str | os.PathLike[str]) -> EstimatorTuning:
-    files = [str(p) for p in paths] or [str(package_config("tank_estimator", "estimator.yaml"))]
-    try:
-        return EstimatorTuning.from_mapping(read_parameter_files(files), source=", ".join(files))
-    except ParameterFileError:
-        raise
-    except ValueError as exc:
-        raise ParameterFileError(f"{', '.join(files)}: {exc}") from exc
+    return load_config(EstimatorTuning.from_mapping, "tank_estimator", "estimator.yaml", paths)
 
 
 class OffsetFreeFilter(ABC):

@@ -26,7 +26,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from tank_plant.model import TankParameters
-from tank_plant.params import ParameterFileError, package_config, read_parameter_files, require
+from tank_plant.params import load_config, require
 
 SETTING_NAMES = {
     "N": ("mpc.horizon", int),
@@ -116,13 +116,7 @@ class MPCSettings:
 
 
 def load_mpc_settings(*paths: str | os.PathLike[str]) -> MPCSettings:
-    files = [str(p) for p in paths] or [str(package_config("tank_mpc", "controller.yaml"))]
-    try:
-        return MPCSettings.from_mapping(read_parameter_files(files), source=", ".join(files))
-    except ParameterFileError:
-        raise
-    except ValueError as exc:
-        raise ParameterFileError(f"{', '.join(files)}: {exc}") from exc
+    return load_config(MPCSettings.from_mapping, "tank_mpc", "controller.yaml", paths)
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ from typing import Any, Mapping
 import casadi as ca
 import numpy as np
 
-from tank_plant.params import ParameterFileError, package_config, read_parameter_files, require
+from tank_plant.params import load_config, package_config, require
 
 #: Parameter names in the ROS parameter files (``tank.yaml``), flattened.
 PARAMETER_NAMES = {
@@ -102,14 +102,7 @@ def default_tank_file() -> str:
 
 def load_tank_parameters(*paths: str | os.PathLike[str]) -> TankParameters:
     """Load :class:`TankParameters` from ROS parameter files (default: ``tank.yaml``)."""
-    files = [str(p) for p in paths] or [default_tank_file()]
-    values = read_parameter_files(files)
-    try:
-        return TankParameters.from_mapping(values, source=", ".join(files))
-    except ValueError as exc:
-        if isinstance(exc, ParameterFileError):
-            raise
-        raise ParameterFileError(f"{', '.join(files)}: {exc}") from exc
+    return load_config(TankParameters.from_mapping, "tank_plant", "tank.yaml", paths)
 
 
 def _is_symbolic(*values: Any) -> bool:

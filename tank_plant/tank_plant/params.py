@@ -7,13 +7,14 @@ flattened with dots, exactly as ROS 2 names them (``tank.height``).
 from __future__ import annotations
 
 import os
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import yaml
 
 WILDCARD_NODE = "/**"
+T = TypeVar("T")
 
 
 class ParameterFileError(ValueError):
@@ -90,6 +91,21 @@ def package_config(package: str, filename: str) -> Path:
     if not candidate.is_file():
         raise ParameterFileError(f"config/{filename} of package '{package}' not found")
     return candidate
+
+
+def load_config(build: Callable[[dict[str, Any], str], T], package: str, filename: str,
+                paths: Iterable[str | os.PathLike[str]] = ()) -> T:
+    """``build(values, source)`` from the merged parameter files ``paths`` (default: the
+    package's ``config/<filename>``). Any invalid value raises :class:`ParameterFileError`
+    naming the files and the parameter."""
+    files = [str(p) for p in paths] or [str(package_config(package, filename))]
+    source = ", ".join(files)
+    try:
+        return build(read_parameter_files(files), source)
+    except ParameterFileError:
+        raise
+    except ValueError as exc:
+        raise ParameterFileError(f"{source}: {exc}") from exc
 
 
 def require(values: Mapping[str, Any], name: str, kind: type = float, source: str = "parameters") -> Any:
