@@ -13,6 +13,7 @@ a new bag.
 """
 from __future__ import annotations
 
+import math
 import struct
 from collections import defaultdict
 from dataclasses import dataclass
@@ -46,12 +47,16 @@ def message_counts(bag: str | Path) -> dict[str, tuple[str, int]]:
         return {c.topic: (c.msgtype, c.msgcount) for c in reader.connections}
 
 
-def read_closed_loop(bag: str | Path, namespace: str = "/tank") -> ClosedLoopResult:
+def read_closed_loop(bag: str | Path, namespace: str, sample_time: float) -> ClosedLoopResult:
     """The samples of a run in the columns of the offline closed loop: the controller's
-    per-sample status joined, on the sample time, with the plant's (true level)."""
+    per-sample status joined with the plant's (true level) on the sample k = t/T_s (in
+    lockstep the controller solves at t_k exactly; accelerated, up to a /clock step later)."""
+    def sample(t: str) -> int:
+        return int(math.floor(float(t) / sample_time + 1e-6))
+
     samples = [s for s in statuses(bag, f"{namespace}/controller") if "t_s" in s]
-    true_level = {s["sim_time_s"]: float(s["level_m"]) for s in statuses(bag, f"{namespace}/plant")}
-    samples = [s for s in samples if s["t_s"] in true_level]
+    true_level = {sample(s["sim_time_s"]): float(s["level_m"]) for s in statuses(bag, f"{namespace}/plant")}
+    samples = [s for s in samples if sample(s["t_s"]) in true_level]
     if not samples:
         raise ValueError(f"{bag}: no samples of {namespace} (no controller and plant status at the same time)")
 
@@ -59,8 +64,9 @@ def read_closed_loop(bag: str | Path, namespace: str = "/tank") -> ClosedLoopRes
         return np.array([float(s[key]) for s in samples])
 
     return ClosedLoopResult(
-        mode=samples[0]["mode"], t=column("t_s"), reference=column("reference_m"),
-        level=np.array([true_level[s["t_s"]] for s in samples]),
+        mode=samples[0]["mode"], t=np.array([sample(s["t_s"]) * sample_time for s in samples]),
+        reference=column("reference_m"),
+        level=np.array([true_level[sample(s["t_s"])] for s in samples]),
         level_estimate=column("level_estimate_m"), disturbance_estimate=column("disturbance_estimate_m3s"),
         inlet_flow=column("inlet_flow_m3s"), solve_time=column("solve_time_s"),
         success=np.array([s["status"] == "optimal" for s in samples]), status=[s["status"] for s in samples],

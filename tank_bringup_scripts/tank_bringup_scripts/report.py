@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     results, metrics = [], {}
     for bag in args.bags:
         try:
-            result = read_closed_loop(readable_bag(bag), args.namespace)
+            result = read_closed_loop(readable_bag(bag), args.namespace, params.T_s)
         except (ValueError, OSError) as exc:
             parser.error(str(exc))
         results.append(result)

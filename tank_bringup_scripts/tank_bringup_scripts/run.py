@@ -6,7 +6,7 @@ publisher, the estimator, the controller and the plant, each its own process
 with the packages' parameter files, waits until the graph is connected (the
 recorder matched, the controller has its reference), starts the plant, shows
 the progress (sim time, level, flow), and at the end or on Ctrl-C / SIGTERM
-stops every process (SIGINT, then SIGKILL after 5 s) so the bag is finalized.
+stops every process (SIGINT, SIGKILL for any still running after 4.5 s) so the bag is finalized.
 Exits non-zero if a node died. By default the stack runs in its own ROS domain
 with localhost-only discovery.
 """
@@ -30,7 +30,10 @@ from tank_bringup_scripts.cli import add_configuration_arguments, configuration_
 from tank_bringup_scripts.closed_loop import MODES
 
 CLOCK_MODES = ("lockstep", "realtime", "accelerated")
-STOP_TIMEOUT = 5.0
+#: Wall seconds from the stop request until every child is gone (SIGKILL for the rest); the last
+#: RECORDER_STOP_TIME of them are the recorder's alone, to drain and finalize the bag.
+STOP_TIMEOUT = 4.5
+RECORDER_STOP_TIME = 1.5
 DEFAULT_DOMAIN_ID = 42
 #: Topics each node publishes: the recorder waits for them before the plant starts.
 NODE_TOPICS = {
@@ -95,19 +98,27 @@ class Stack:
     def dead(self) -> list[Child]:
         return [c for c in self.children if not c.stopping and c.process.poll() is not None]
 
-    def stop(self, child: Child) -> None:
-        child.stopping = True
-        if child.process.poll() is None:
-            child.process.send_signal(signal.SIGINT)
-        try:
-            child.process.wait(STOP_TIMEOUT)
-        except subprocess.TimeoutExpired:
-            child.process.kill()
-            child.process.wait()
+    @staticmethod
+    def stop(children: list[Child], deadline: float) -> None:
+        """SIGINT to every child at once; SIGKILL to those still running at ``deadline``."""
+        for child in children:
+            child.stopping = True
+            if child.process.poll() is None:
+                child.process.send_signal(signal.SIGINT)
+        for child in children:
+            try:
+                child.process.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                child.process.kill()
+                child.process.wait()
 
     def stop_all(self) -> None:
-        for child in reversed(self.children):  # the recorder, started first, stops last
-            self.stop(child)
+        """Every child is gone within STOP_TIMEOUT s, also when one hangs: the nodes first, all
+        at once, then the recorder, so it records what they published last."""
+        deadline = time.monotonic() + STOP_TIMEOUT
+        nodes = [c for c in self.children if c.name != "recorder"]
+        self.stop(nodes, deadline - RECORDER_STOP_TIME)
+        self.stop([c for c in self.children if c.name == "recorder"], deadline)
 
 
 def stack_environment(domain_id: int | None, localhost_only: bool) -> dict[str, str]:
@@ -130,6 +141,7 @@ def run_parameters(args: argparse.Namespace, config, bag: Path | None) -> dict:
             "initial_level": sc.initial_level, "disturbance": sc.disturbance,
             "disturbance_start": sc.disturbance_start, "noise_std": sc.noise_std, "seed": sc.seed,
             "stop_time": float(sc.duration), "lockstep.autostart": False,
+            "lockstep.wait_for_subscribers": ["recorder"] if bag is not None else [""],
         },
         "/**/controller": {"mode": args.mode, "mpc.horizon": s.N, "mpc.weight_tracking": s.Q_x,
                            "mpc.weight_input_rate": s.Q_u},
@@ -216,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
         deadline = time.monotonic() + args.timeout
         monitor.wait_until(lambda: (recorder is None or "recorder ready" in recorder.lines) and monitor.stack_ready,
                            check, deadline, "the stack to connect")
-        if args.clock == "lockstep":
+        if args.clock != "realtime":
             monitor.start_plant(check, deadline)
         monitor.progress(lambda: plant.process.poll() is not None, check, config.scenario.duration)
         if plant.process.returncode != 0:
@@ -244,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
     if code == 0 and args.csv:
         from tank_bringup_scripts.bag_io import read_closed_loop
 
-        read_closed_loop(args.bag, args.namespace).write_csv(args.csv)
+        read_closed_loop(args.bag, args.namespace, config.params.T_s).write_csv(args.csv)
         print(f"csv: {args.csv}", flush=True)
     return code
 

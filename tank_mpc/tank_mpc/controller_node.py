@@ -30,6 +30,8 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
@@ -48,6 +50,8 @@ from tank_plant.ros_interface import (
 MODES = ("nmpc", "lmpc")
 DESIGN_MODEL = {"nmpc": "nonlinear", "lmpc": "linear"}
 WATCHDOG_PERIOD = 0.005
+#: As rclpy's own time source subscribes to /clock.
+CLOCK_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 _DESCRIPTIONS = {
     "N": "prediction horizon N [samples]", "Q_x": "tracking weight Q_x [1/m^2]",
@@ -98,11 +102,13 @@ class ControllerNode(Node):
         self.sub_estimate = self.create_subscription(JointState, Topics.STATE_ESTIMATE, self._on_estimate, DATA_QOS)
         self.create_subscription(Float64, Topics.SETPOINT, self._on_setpoint, LATCHED_QOS)
         self.create_subscription(JointTrajectory, Topics.REFERENCE_TRAJECTORY, self._on_trajectory, LATCHED_QOS)
+        self.clock_subscription = self.create_subscription(ClockMsg, Topics.CLOCK, self._on_clock, CLOCK_QOS)
 
         self.estimate: Estimate | None = None
         self.fresh_estimate = False  # an estimate arrived since the last sample was solved
         self.due_since: float | None = None  # wall time the current sample became due
         self.sample_timer = None
+        self.clock_seen_ns: int | None = None  # time of the first /clock message (sim time)
         self.reference: ReferenceProfile | None = None
         self.reference_source = "none"
         self.last_flow: float | None = None
@@ -166,21 +172,20 @@ class ControllerNode(Node):
         self.estimate = Estimate(levels, disturbances, flow, self.get_clock().now().nanoseconds)
         self.fresh_estimate = True
         if self.sample_timer is None:
-            self.sample_timer = self.create_timer(self.params.T_s, self._on_sample_timer)
-            self._run_sample()
+            self._start_sampling()
         elif self.due_since is not None:
             self._run_sample()
 
     def _on_setpoint(self, msg: Float64) -> None:
         value = finite_float(msg.data)
         if value is None:
-            self._warn(f"rejected setpoint {msg.data!r}: not a finite number")
+            self._reject_reference(f"rejected setpoint {msg.data!r}: not a finite number")
             return
         self._set_reference(ReferenceProfile.constant(value), "setpoint")
 
     def _on_trajectory(self, msg: JointTrajectory) -> None:
         if not msg.points:
-            self._warn("rejected reference trajectory: it has no points")
+            self._reject_reference("rejected reference trajectory: it has no points")
             return
         base = self.get_clock().now().nanoseconds if (msg.header.stamp.sec, msg.header.stamp.nanosec) == (0, 0) \
             else msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
@@ -188,7 +193,7 @@ class ControllerNode(Node):
         for point in msg.points:
             level = finite_float(point.positions[0]) if len(point.positions) else None
             if level is None:
-                self._warn("rejected reference trajectory: a point without a finite positions[0] (level)")
+                self._reject_reference("rejected reference trajectory: a point without a finite positions[0] (level)")
                 return
             offset = point.time_from_start.sec * 1_000_000_000 + point.time_from_start.nanosec
             times.append((base + offset) / 1e9)
@@ -196,17 +201,25 @@ class ControllerNode(Node):
         try:
             profile = ReferenceProfile(times, levels)
         except ValueError as exc:
-            self._warn(f"rejected reference trajectory: {exc}")
+            self._reject_reference(f"rejected reference trajectory: {exc}")
             return
         self._set_reference(profile, f"trajectory ({len(times)} points)")
 
+    def _reject_reference(self, reason: str) -> None:
+        """A reference that cannot be used: the previous one stays; the reason is logged
+        (throttled) and published on /diagnostics (WARN)."""
+        self._warn(reason + "; keeping the previous reference")
+        self._publish_status(DiagnosticStatus.WARN, reason, {"reference_source": self.reference_source})
+
     def _set_reference(self, profile: ReferenceProfile, source: str) -> None:
         s = self.settings
+        level, message = DiagnosticStatus.OK, "reference received"
         if any(not s.h_min <= v <= s.h_max for v in profile.levels):
-            self._warn(f"reference clipped into the level bounds [{s.h_min}, {s.h_max}] m")
-            profile = profile.clipped(s.h_min, s.h_max)
+            message = f"reference received, clipped into the level bounds [{s.h_min}, {s.h_max}] m"
+            self._warn(message)
+            level, profile = DiagnosticStatus.WARN, profile.clipped(s.h_min, s.h_max)
         self.reference, self.reference_source = profile, source
-        self._publish_status(DiagnosticStatus.OK, "reference received", {"reference_source": source})
+        self._publish_status(level, message, {"reference_source": source})
 
     # -- the sample ------------------------------------------------------------------------
     def _on_sample_timer(self) -> None:
@@ -215,7 +228,26 @@ class ControllerNode(Node):
         elif self.due_since is None:
             self.due_since = time.monotonic()
 
+    def _start_sampling(self) -> None:
+        """The first estimate starts the sample timer (so it runs in phase with the
+        measurements). Under sim time, not before the node clock has its first /clock:
+        until then it reads 0 and would stamp and time the sample wrongly."""
+        if self.clock_seen_ns is None and self.get_clock().ros_time_is_active:
+            return  # the watchdog tries again once /clock has arrived
+        now = self.get_clock().now().nanoseconds
+        if self.clock_seen_ns is not None and now < self.clock_seen_ns:
+            return  # the time source has not applied that /clock yet
+        self.estimate.received_ns = max(self.estimate.received_ns, now)
+        self.sample_timer = self.create_timer(self.params.T_s, self._on_sample_timer)
+        self._run_sample()
+
+    def _on_clock(self, msg: ClockMsg) -> None:
+        if self.clock_seen_ns is None:
+            self.clock_seen_ns = msg.clock.sec * 1_000_000_000 + msg.clock.nanosec
+
     def _on_watchdog(self) -> None:
+        if self.sample_timer is None and self.estimate is not None:
+            self._start_sampling()
         if self.due_since is not None and time.monotonic() - self.due_since >= self.values["estimate_wait"]:
             self._run_sample()
 
@@ -230,6 +262,8 @@ class ControllerNode(Node):
         u_prev = self._previous_input(est, model)
         r = None if self.reference is None else self.reference.preview(t, self.settings.N, self.params.T_s)
         if est is None or age > self.values["estimate_timeout"]:
+            if self.last_flow is not None:  # a stale estimate's applied flow is as old as it: go on from the last command
+                u_prev = self.last_flow
             solution = self._safe_solution(u_prev, r, est, model, "estimate stale" if est else "no estimate")
             level = DiagnosticStatus.ERROR
         elif r is None:

@@ -13,5 +13,6 @@
     command_timeout: 6.0          # no command for this long [s] -> valve to failsafe_flow
     failsafe_flow: 0.0            # [m^3/s]; 0 closes the inlet
     lockstep:
-      autostart: true             # start when a controller and an estimator are connected; false: wait for ~/start
+      autostart: true             # lockstep, accelerated: start when a controller and an estimator are connected; false: wait for ~/start
+      wait_for_subscribers: [""]  # node names that must subscribe to every plant topic first (e.g. ["recorder"])
       step_timeout: 1.0           # wall seconds to wait for the command of a sample before going on without it

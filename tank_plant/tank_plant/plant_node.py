@@ -24,6 +24,7 @@ import time
 from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -59,7 +60,10 @@ PLANT_SPECS = [
     ParameterSpec("command_timeout", "no valid command for this long [s] -> fail-safe flow", minimum=1e-3),
     ParameterSpec("failsafe_flow", "fail-safe inlet flow [m^3/s] (0 closes the inlet)", minimum=0.0),
     ParameterSpec("stop_time", "sim time [s] at which the plant stops and exits; 0 runs forever", minimum=0.0, read_only=True),
-    ParameterSpec("lockstep.autostart", "lockstep: start once a controller and an estimator are connected", read_only=True),
+    ParameterSpec("lockstep.autostart", "lockstep and accelerated: start once a controller and an estimator are "
+                  "connected (false: wait for ~/start)", read_only=True),
+    ParameterSpec("lockstep.wait_for_subscribers", "lockstep and accelerated: node names (e.g. recorder) that must "
+                  "subscribe to every plant topic before it starts", read_only=True),
     ParameterSpec("lockstep.step_timeout", "lockstep: wall seconds to wait for a sample's command", minimum=1e-3, maximum=60.0),
 ]
 
@@ -72,6 +76,7 @@ class PlantNode(Node):
         self.params = declare_tank_parameters(self)
         defaults = read_parameter_files([package_config("tank_plant", "plant.yaml")])
         defaults["stop_time"] = 0.0
+        defaults.setdefault("lockstep.wait_for_subscribers", [""])
         values = declare_parameters(self, PLANT_SPECS, defaults)
         if values["initial_level"] > self.params.h_max:
             raise ValueError(f"parameter 'initial_level' must be <= tank.height ({self.params.h_max}), got {values['initial_level']}")
@@ -105,17 +110,16 @@ class PlantNode(Node):
             self._wall_start = time.monotonic()
             self.create_timer(self.params.T_s, self._on_realtime_sample, clock=steady)
             self._publish_sample()
-        elif self.mode == "accelerated":
-            self.clock_step_ns = int(round(values["clock_step"] * NS_PER_S))
-            self.create_timer(values["clock_step"] / values["real_time_factor"], self._on_accelerated_tick, clock=steady)
-            self._publish_clock()
-            self._publish_sample()
-        else:
+        else:  # sim time: paused until started (autostart or ~/start), so no sample is lost to start-up
             self.running = False
             self.waiting_since = 0.0
-            self.command_received = False
             self.autostart = values["lockstep.autostart"]
+            self.wait_for_subscribers = [n for n in values["lockstep.wait_for_subscribers"] if n]
             self.create_service(Trigger, "~/start", self._on_start)
+            if self.mode == "accelerated":
+                self.clock_step_ns = int(round(values["clock_step"] * NS_PER_S))
+                self.create_timer(values["clock_step"] / values["real_time_factor"], self._on_accelerated_tick,
+                                  clock=steady)
             self.create_timer(WATCHDOG_PERIOD, self._on_lockstep_watchdog, clock=steady)
         self.get_logger().info(f"plant ready: clock_mode={self.mode}, h(0)={values['initial_level']} m, "
                                f"T_s={self.params.T_s} s")
@@ -212,6 +216,8 @@ class PlantNode(Node):
             self._publish_sample()
 
     def _on_accelerated_tick(self) -> None:
+        if not self.running:
+            return
         next_sample = (self.k + 1) * self.T_s_ns
         self.t_ns = min(self.t_ns + self.clock_step_ns, next_sample)
         self._publish_clock()
@@ -220,25 +226,42 @@ class PlantNode(Node):
             self._publish_sample()
         self._check_stop()
 
-    # -- lockstep --------------------------------------------------------------------
+    # -- start (accelerated and lockstep) ----------------------------------------------
     def _connected(self) -> bool:
-        return (self.sub_command.get_publisher_count() > 0 and self.pub_level.get_subscription_count() > 0
-                and publishers_matched(self))
+        """A controller and an estimator are connected, every publisher is matched with the
+        subscriptions it has discovered, and the nodes named in ``lockstep.wait_for_subscribers``
+        (e.g. the recorder) subscribe to every topic the plant publishes."""
+        if not (self.sub_command.get_publisher_count() > 0 and self.pub_level.get_subscription_count() > 0
+                and publishers_matched(self)):
+            return False
+        for publisher in self._own_publishers():
+            nodes = {info.node_name for info in self.get_subscriptions_info_by_topic(publisher.topic_name)}
+            if any(name not in nodes for name in self.wait_for_subscribers):
+                return False
+        return True
+
+    def _own_publishers(self) -> list:
+        return [p for p in (self.pub_level, self.pub_true_level, self.pub_applied, self.pub_diagnostics, self.pub_clock)
+                if p is not None]
 
     def _on_start(self, request, response):
         if not self._connected():
-            response.success, response.message = False, "not connected: no controller or no estimator yet"
+            response.success, response.message = False, "not connected yet (controller, estimator, subscribers)"
         else:
-            response.success = self._lockstep_start()
+            response.success = self._start()
             response.message = "started" if response.success else "already running or finished"
         return response
 
-    def _lockstep_start(self) -> bool:
+    def _start(self) -> bool:
         if self.running or self.finished:
             return False
         self.running = True
-        self.get_logger().info("lockstep: started")
-        self._lockstep_begin_sample()
+        self.get_logger().info(f"{self.mode}: started")
+        if self.mode == "lockstep":
+            self._lockstep_begin_sample()
+        else:
+            self._publish_clock()
+            self._publish_sample()
         return True
 
     def _lockstep_begin_sample(self) -> None:
@@ -262,13 +285,17 @@ class PlantNode(Node):
             self.finished = True
             self.running = False
             self.get_logger().info(f"stop_time reached at t = {self.t} s after {self.k} samples")
+            for publisher in self._own_publishers():  # let every subscriber (the recorder) get the last samples
+                publisher.wait_for_all_acked(Duration(seconds=2.0))
             raise SystemExit(0)
         return self.finished
 
     def _on_lockstep_watchdog(self) -> None:
         if not self.running:
             if self.autostart and not self.finished and self._connected():
-                self._lockstep_start()
+                self._start()
+            return
+        if self.mode != "lockstep":
             return
         now = time.monotonic()
         if now - self.waiting_since > self.step_timeout:

@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import importlib
 import math
+import signal
 import sys
+import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -19,6 +21,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 
 from tank_plant.model import PARAMETER_NAMES, TankParameters
 from tank_plant.params import package_config, read_parameter_files
@@ -202,24 +205,51 @@ def diagnostic_array(node: Node, status: DiagnosticStatus) -> DiagnosticArray:
     return msg
 
 
+def _drain(executor: SingleThreadedExecutor) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    start = idle_since = time.monotonic()
+    while time.monotonic() - idle_since < DRAIN_IDLE and time.monotonic() - start < DRAIN_LIMIT:
+        before = time.monotonic()
+        executor.spin_once(timeout_sec=DRAIN_IDLE / 4)
+        if time.monotonic() - before < DRAIN_IDLE / 4 * 0.9:  # something was handled
+            idle_since = time.monotonic()
+
+
 def _format(value: Any) -> str:
     if isinstance(value, float):
         return repr(value)
     return str(value)
 
 
-def run_node(factory: Callable[[], Node], args: list[str] | None = None) -> int:
+def run_node(factory: Callable[[], Node], args: list[str] | None = None, drain: bool = False) -> int:
     """Create the node and spin it until Ctrl-C, SIGTERM or shutdown (see :func:`run_nodes`)."""
-    return run_nodes([factory], args)
+    return run_nodes([factory], args, drain)
 
 
-def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = None) -> int:
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
+#: With ``drain``: after a signal, messages already received are handled until none
+#: has come for this long [s] (at most DRAIN_LIMIT s).
+DRAIN_IDLE = 0.2
+DRAIN_LIMIT = 3.0
+
+
+def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = None, drain: bool = False) -> int:
     """Create the nodes, compose them in one executor, spin until Ctrl-C, SIGTERM or shutdown.
 
-    Spins with a short timeout so that a signal always ends the loop. A node that
-    cannot start (e.g. a bad parameter file) logs why and the function returns 2."""
+    Spins with a short timeout so that a signal always ends the loop. With ``drain``
+    (the recorder) a signal does not shut ROS down at once: the messages already
+    delivered are handled first. A node that cannot start (e.g. a bad parameter
+    file) logs why and the function returns 2."""
     factories = list(factories)
-    rclpy.init(args=args)
+    if drain:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        signal.signal(signal.SIGINT, _interrupt)
+        signal.signal(signal.SIGTERM, _interrupt)
+    else:
+        rclpy.init(args=args)
     nodes: list[Node] = []
     code = 0
     try:
@@ -231,7 +261,8 @@ def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = 
         while rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        if drain and nodes and rclpy.ok():
+            _drain(executor)
     except Exception as exc:  # noqa: BLE001 - report why a node could not start, then fail
         if len(nodes) < len(factories):
             print(f"[FATAL] cannot start: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
