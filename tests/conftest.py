@@ -61,3 +61,14 @@ def ros_env(tmp_path):
     from ros_harness import next_domain_id, ros_environment
 
     return ros_environment(next_domain_id())
+
+
+@pytest.fixture
+def stop_at_teardown():
+    """A list to append started NodeProcess objects to: each still running at the end of the
+    test is stopped (SIGINT, then SIGKILL), even when the test failed half-way."""
+    from ros_harness import stop_all
+
+    processes = []
+    yield processes
+    stop_all(processes)

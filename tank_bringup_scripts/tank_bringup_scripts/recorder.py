@@ -106,7 +106,7 @@ class Recorder(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    return run_node(Recorder, args, drain=True)
+    return run_node(Recorder, args, drain=lambda recorder: sum(recorder.counts.values()))
 
 
 if __name__ == "__main__":

@@ -205,14 +205,14 @@ def diagnostic_array(node: Node, status: DiagnosticStatus) -> DiagnosticArray:
     return msg
 
 
-def _drain(executor: SingleThreadedExecutor) -> None:
+def _drain(executor: SingleThreadedExecutor, handled: Callable[[], int]) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     start = idle_since = time.monotonic()
+    count = handled()
     while time.monotonic() - idle_since < DRAIN_IDLE and time.monotonic() - start < DRAIN_LIMIT:
-        before = time.monotonic()
         executor.spin_once(timeout_sec=DRAIN_IDLE / 4)
-        if time.monotonic() - before < DRAIN_IDLE / 4 * 0.9:  # something was handled
-            idle_since = time.monotonic()
+        if handled() != count:
+            count, idle_since = handled(), time.monotonic()
 
 
 def _format(value: Any) -> str:
@@ -221,7 +221,8 @@ def _format(value: Any) -> str:
     return str(value)
 
 
-def run_node(factory: Callable[[], Node], args: list[str] | None = None, drain: bool = False) -> int:
+def run_node(factory: Callable[[], Node], args: list[str] | None = None,
+             drain: Callable[[Node], int] | None = None) -> int:
     """Create the node and spin it until Ctrl-C, SIGTERM or shutdown (see :func:`run_nodes`)."""
     return run_nodes([factory], args, drain)
 
@@ -236,15 +237,17 @@ DRAIN_IDLE = 0.2
 DRAIN_LIMIT = 3.0
 
 
-def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = None, drain: bool = False) -> int:
+def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = None,
+              drain: Callable[[Node], int] | None = None) -> int:
     """Create the nodes, compose them in one executor, spin until Ctrl-C, SIGTERM or shutdown.
 
     Spins with a short timeout so that a signal always ends the loop. With ``drain``
-    (the recorder) a signal does not shut ROS down at once: the messages already
-    delivered are handled first. A node that cannot start (e.g. a bad parameter
-    file) logs why and the function returns 2."""
+    (the recorder: a count of the messages it has handled) a signal does not shut
+    ROS down at once: the messages already delivered are handled first, until the
+    count stops growing. A node that cannot start (e.g. a bad parameter file) logs
+    why and the function returns 2."""
     factories = list(factories)
-    if drain:
+    if drain is not None:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
         signal.signal(signal.SIGINT, _interrupt)
         signal.signal(signal.SIGTERM, _interrupt)
@@ -261,8 +264,8 @@ def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = 
         while rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
-        if drain and nodes and rclpy.ok():
-            _drain(executor)
+        if drain is not None and nodes and rclpy.ok():
+            _drain(executor, lambda: drain(nodes[0]))
     except Exception as exc:  # noqa: BLE001 - report why a node could not start, then fail
         if len(nodes) < len(factories):
             print(f"[FATAL] cannot start: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)

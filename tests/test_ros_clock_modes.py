@@ -1,0 +1,73 @@
+"""The plant's non-lockstep clock modes: real time (one command per 2 s of wall time) and
+the run script with ``--clock accelerated``."""
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from ros_harness import Echo, NodeProcess, start_stack, stop_all, wait_for
+from tank_bringup_scripts.closed_loop import ClosedLoopResult
+
+pytestmark = pytest.mark.ros
+
+WINDOW = 20.0  # wall seconds
+
+
+def test_realtime_one_command_per_sample(ros_env, tmp_path, stop_at_teardown):
+    """Plant clock_mode realtime, the other nodes on wall time: 10 +- 1 commands in 20 s."""
+    echo = Echo(["/tank/inlet_flow:std_msgs/msg/Float64", "/tank/state_estimate:sensor_msgs/msg/JointState"],
+                ros_env, tmp_path / "echo.log")
+    stop_at_teardown.append(echo)
+    wait_for(echo.ready, 30, "the echo")
+
+    def connected(processes):
+        def ready():
+            for p in processes:
+                assert p.alive(), p.output()[-3000:]
+            return echo.matched("/tank/inlet_flow") and echo.matched("/tank/state_estimate")
+        wait_for(ready, 60, "the controller and the estimator")
+
+    stack = []
+    try:
+        stack = start_stack(ros_env, tmp_path, clock_mode="realtime", before_plant=connected)
+        wait_for(lambda: echo.messages("/tank/inlet_flow"), 30, "the first command")
+        t0 = echo.messages("/tank/inlet_flow")[0]["wall"]
+        # a window from 1 s after the first command: no sample falls near its ends
+        wait_for(lambda: time.time() > t0 + 1.0 + WINDOW + 0.5, WINDOW + 10, "the end of the window")
+        for p in stack:
+            assert p.alive(), p.output()[-3000:]
+    finally:
+        echo.stop()
+        stop_all(stack)
+    walls = [r["wall"] for r in echo.messages("/tank/inlet_flow")]
+    count = sum(1 for w in walls if t0 + 1.0 <= w < t0 + 1.0 + WINDOW)
+    gaps = np.diff(walls)
+    print(f"realtime: {count} inlet_flow messages in {WINDOW:.0f} s of wall time; gaps {np.round(gaps, 3).tolist()}")
+    assert 9 <= count <= 11
+    assert np.all(np.abs(gaps - 2.0) < 0.5), gaps
+    flows = [r["data"]["data"] for r in echo.messages("/tank/inlet_flow")]
+    assert all(0.0 <= u <= 0.1 for u in flows)
+
+
+def test_run_script_accelerated(ros_env, tmp_path):
+    """``run --clock accelerated --rate 10 --duration 60``: every sample in the CSV, the tank
+    at its initial steady state (0.4 m, the reference until the step at 50 s) from the start."""
+    bag, csv = tmp_path / "bag", tmp_path / "run.csv"
+    argv = [sys.executable, "-m", "tank_bringup_scripts.run", "--mode", "nmpc", "--scenario", "paper",
+            "--clock", "accelerated", "--rate", "10", "--duration", "60", "--bag", str(bag), "--csv", str(csv),
+            "--domain-id", ros_env["ROS_DOMAIN_ID"], "--quiet"]
+    run = NodeProcess(argv, ros_env, tmp_path / "run.log")
+    try:
+        code = run.wait(120)
+    finally:
+        run.stop()
+    assert code == 0, run.output()[-4000:]
+    result = ClosedLoopResult.read_csv(csv)
+    print(f"accelerated: samples at t = {result.t.tolist()}; levels {np.round(result.level[:5], 4).tolist()}")
+    np.testing.assert_array_equal(result.t, 2.0 * np.arange(30))
+    # the preview starts the ramp 9 samples ahead of the step at 50 s: the level holds until then
+    assert np.all(np.abs(result.level[result.t <= 32.0] - 0.4) < 1e-3), result.level
+    assert np.all(np.abs(np.diff(result.inlet_flow)) <= 0.01 + 1e-9)

@@ -1,0 +1,226 @@
+"""The run script in lockstep: it reproduces the offline closed loop, is repeatable, and
+records a complete bag (rosbags-readable, MCAP, sim-time stamps) that report.py turns
+into the figure and the metrics table.
+
+Each mode runs twice, each run in its own ROS domain (4 runs, ~10 s each); the first
+run of each mode also has an Echo process subscribed to every topic of the stack."""
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from rosbags.rosbag2 import Reader
+from rosbags.typesys import Stores, get_typestore
+
+from ros_harness import Echo, NodeProcess, next_domain_id, ros_environment, wait_for
+from tank_bringup_scripts.closed_loop import ClosedLoopResult, run_closed_loop
+from tank_bringup_scripts.scenario import paper_scenario
+from tank_estimator.filters import load_estimator_tuning
+from tank_mpc.settings import load_mpc_settings
+from tank_plant.model import load_tank_parameters
+from tank_plant.ros_interface import STACK_TOPICS, resolve
+
+pytestmark = pytest.mark.ros
+
+MODES = ("nmpc", "lmpc")
+NS = "/tank"
+SAMPLES = 200  # 400 s / 2 s
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+#: Published once per sample in lockstep: plant (3), estimator (3), controller (2), /clock.
+PER_SAMPLE = ("level", "true_level", "applied_inlet_flow", "state_estimate", "level_estimate",
+              "disturbance_estimate", "inlet_flow", "predicted_level")
+TYPES = {resolve(NS, name): type_name for name, type_name, _ in STACK_TOPICS}
+
+
+def run_lockstep(mode: str, workdir: Path, echo: bool) -> dict:
+    env = ros_environment(next_domain_id())
+    workdir.mkdir(parents=True)
+    bag, csv = workdir / "bag", workdir / "run.csv"
+    echo_process = None
+    if echo:
+        echo_process = Echo([f"{topic}:{type_name}" for topic, type_name in TYPES.items()], env, workdir / "echo.log")
+        try:
+            wait_for(echo_process.ready, 30, "the echo process")
+        except AssertionError:
+            echo_process.stop()
+            raise
+    argv = [sys.executable, "-m", "tank_bringup_scripts.run", "--mode", mode, "--scenario", "paper",
+            "--clock", "lockstep", "--duration", "400", "--bag", str(bag), "--csv", str(csv),
+            "--domain-id", env["ROS_DOMAIN_ID"], "--namespace", NS, "--quiet"]
+    run = NodeProcess(argv, env, workdir / "run.log")
+    start = time.monotonic()
+    try:
+        code = run.wait(180)
+    finally:
+        run.stop()
+        if echo_process is not None:
+            # the recorder has every message once the run is over; give the echo a moment too
+            try:
+                wait_for(lambda: len(echo_process.messages(resolve(NS, "true_level"))) >= SAMPLES
+                         or not echo_process.alive(), 5, "the echo to see every sample")
+            except AssertionError:
+                pass  # test_bag_counts_equal_what_an_echo_saw reports the difference
+            echo_process.stop()
+    wall = time.monotonic() - start
+    print(f"lockstep {mode}: {wall:.1f} s wall (run script, incl. start-up and CSV)")
+    assert code == 0, f"run script failed ({code}):\n{run.output()[-4000:]}"
+    assert "run finished" in run.output()
+    counts = None
+    if echo_process is not None:
+        counts = {}
+        for record in echo_process.messages():
+            counts[record["topic"]] = counts.get(record["topic"], 0) + 1
+    return {"bag": bag, "csv": csv, "wall": wall, "echo_counts": counts, "log": run.output()}
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("lockstep")
+    out = {mode: [run_lockstep(mode, base / f"{mode}_{i}", echo=(i == 0)) for i in range(2)] for mode in MODES}
+    print("lockstep wall times: " + ", ".join(f"{m} {r['wall']:.1f} s" for m, rs in out.items() for r in rs))
+    return out
+
+
+@pytest.fixture(scope="module")
+def offline():
+    params, settings, tuning = load_tank_parameters(), load_mpc_settings(), load_estimator_tuning()
+    return {mode: run_closed_loop(mode, paper_scenario(), params, settings, tuning) for mode in MODES}
+
+
+def bag_values(bag: Path, topic: str) -> list[tuple[int, object]]:
+    with Reader(bag) as reader:
+        connections = [c for c in reader.connections if c.topic == topic]
+        return [(stamp, TYPESTORE.deserialize_cdr(raw, c.msgtype)) for c, stamp, raw in reader.messages(connections)]
+
+
+# -- 1. lockstep reproduces the offline loop -------------------------------------------------------
+
+@pytest.mark.parametrize("mode", MODES)
+def test_lockstep_csv_equals_offline(runs, offline, mode):
+    ros = ClosedLoopResult.read_csv(runs[mode][0]["csv"], mode)
+    ref = offline[mode]
+    assert len(ros.t) == SAMPLES
+    np.testing.assert_array_equal(ros.t, 2.0 * np.arange(SAMPLES))
+    diff = np.abs(ros.inlet_flow - ref.inlet_flow)
+    print(f"{mode}: largest |inlet flow ROS - offline| = {diff.max():.3e} m^3/s")
+    assert diff.max() <= 1e-9, f"sample {int(diff.argmax())}: {ros.inlet_flow[diff.argmax()]} vs {ref.inlet_flow[diff.argmax()]}"
+    np.testing.assert_allclose(ros.level, ref.level, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(ros.level_estimate, ref.level_estimate, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(ros.disturbance_estimate, ref.disturbance_estimate, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(ros.reference, ref.reference)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_lockstep_inlet_flow_topic_equals_offline(runs, offline, mode):
+    """The commands on /tank/inlet_flow themselves, not only the controller's status."""
+    flows = np.array([msg.data for _, msg in bag_values(runs[mode][0]["bag"], "/tank/inlet_flow")])
+    assert len(flows) == SAMPLES
+    diff = np.abs(flows - offline[mode].inlet_flow)
+    assert diff.max() <= 1e-9, f"sample {int(diff.argmax())} differs by {diff.max()}"
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_lockstep_is_repeatable(runs, mode):
+    first, second = (Path(r["csv"]).read_text().splitlines() for r in runs[mode])
+    column = first[0].split(",").index("inlet_flow_m3s")
+    flows = [[line.split(",")[column] for line in lines[1:]] for lines in (first, second)]
+    assert len(flows[0]) == len(flows[1]) == SAMPLES
+    assert flows[0] == flows[1]  # repr() of the floats: bitwise equal
+    a, b = (ClosedLoopResult.read_csv(r["csv"]) for r in runs[mode])
+    for name in ("t", "reference", "level", "level_estimate", "disturbance_estimate"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+# -- 4. the bag -------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("mode", MODES)
+def test_bag_metadata(runs, mode):
+    bag = runs[mode][0]["bag"]
+    info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert info["storage_identifier"] == "mcap"
+    assert all(p.endswith(".mcap") and (bag / p).is_file() for p in info["relative_file_paths"])
+    types = {t["topic_metadata"]["name"]: t["topic_metadata"]["type"] for t in info["topics_with_message_count"]}
+    assert types == TYPES
+    counts = {t["topic_metadata"]["name"]: t["message_count"] for t in info["topics_with_message_count"]}
+    assert info["message_count"] == sum(counts.values())
+    # sim time: the bag spans the 200 samples 0..398 s, not the wall epoch
+    assert info["starting_time"]["nanoseconds_since_epoch"] == 0
+    assert info["duration"]["nanoseconds"] == 398_000_000_000
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_bag_counts_types_and_stamps(runs, mode):
+    bag = runs[mode][0]["bag"]
+    with Reader(bag) as reader:
+        assert {c.topic: c.msgtype for c in reader.connections} == TYPES
+        counts = {c.topic: c.msgcount for c in reader.connections}
+        stamps = [stamp for _, stamp, _ in reader.messages()]
+    for name in PER_SAMPLE:
+        assert counts[resolve(NS, name)] == SAMPLES, name
+    assert counts[resolve(NS, "reference_trajectory")] == 1
+    assert counts[resolve(NS, "controller_mode")] == 1
+    assert counts[resolve(NS, "setpoint")] == 0  # the paper reference has 3 breakpoints: a trajectory
+    assert min(stamps) >= 0
+    assert max(stamps) <= 400_000_000_000, f"stamp {max(stamps)} ns is not sim time"
+    # /clock: once per sample (plus repeats while a command is awaited), every t_k once in order
+    clock = [msg.clock.sec * 10**9 + msg.clock.nanosec for _, msg in bag_values(bag, "/clock")]
+    assert sorted(set(clock)) == [k * 2_000_000_000 for k in range(SAMPLES)]
+    assert clock == sorted(clock)
+    assert counts["/clock"] == len(clock) >= SAMPLES
+    # stamped with the recorder's sim time at receipt: in order, on the 2 s sample grid, inside the run
+    for topic in ("/tank/true_level", "/tank/inlet_flow", "/tank/state_estimate"):
+        times = [s for s, _ in bag_values(bag, topic)]
+        assert times == sorted(times) and all(s % 2_000_000_000 == 0 for s in times), topic
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_bag_counts_equal_what_an_echo_saw(runs, mode):
+    """A separate subscriber (like ``ros2 topic echo``) counted what was published."""
+    bag, echo = runs[mode][0]["bag"], runs[mode][0]["echo_counts"]
+    with Reader(bag) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+    for topic in [resolve(NS, n) for n in PER_SAMPLE] + ["/clock", "/tank/reference_trajectory", "/tank/controller_mode"]:
+        assert counts[topic] == echo.get(topic, 0), f"{topic}: bag {counts[topic]}, echo {echo.get(topic, 0)}"
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_bag_diagnostics_one_status_per_sample(runs, mode):
+    from tank_bringup_scripts.bag_io import statuses
+
+    bag = runs[mode][0]["bag"]
+    controller = [s for s in statuses(bag, "/tank/controller") if "t_s" in s]
+    assert [float(s["t_s"]) for s in controller] == [2.0 * k for k in range(SAMPLES)]
+    assert {s["mode"] for s in controller} == {mode}
+    assert all(s["status"] == "optimal" for s in controller), {s["status"] for s in controller}
+    plant = statuses(bag, "/tank/plant")
+    assert [float(s["sim_time_s"]) for s in plant] == [2.0 * k for k in range(SAMPLES)]
+
+
+def test_report_on_both_bags(runs, offline, tmp_path, capsys):
+    from tank_bringup_scripts import report
+    from tank_bringup_scripts.metrics import compute_metrics, metrics_table
+
+    png = tmp_path / "figure.png"
+    assert report.main([str(runs["nmpc"][0]["bag"]), str(runs["lmpc"][0]["bag"]), "--png", str(png)]) == 0
+    out = capsys.readouterr().out
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    header = next(line for line in out.splitlines() if line.startswith("| metric"))
+    assert header.split("|")[2:4] == [" NMPC ", " LMPC "]
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:4]]
+            for line in out.splitlines() if line.startswith("| ") and not line.startswith("| metric")}
+    assert rows["constraint violations [samples]"] == ["0", "0"]
+    iae = [float(v) for v in rows["IAE [m s]"]]
+    assert all(0 < v < 400 for v in iae)
+    # the same figures of merit as the offline loop (all but the solve times)
+    params, settings = load_tank_parameters(), load_mpc_settings()
+    expected = metrics_table({m: compute_metrics(r.t, r.reference, r.level, r.inlet_flow, r.solve_time, params,
+                                                 settings, r.initial_flow) for m, r in offline.items()})
+    for line in expected.splitlines()[2:]:
+        label = line.split("|")[1].strip()
+        if "solve time" not in label:
+            assert rows[label] == [c.strip() for c in line.split("|")[2:4]], label
+    print(out)

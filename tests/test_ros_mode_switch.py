@@ -1,0 +1,126 @@
+"""Switching the controller NMPC -> LMPC -> NMPC while the tank runs (accelerated plant),
+through the controller's parameter service as ``ros2 param set /tank/controller mode lmpc``
+does: bumpless (no move beyond the rate limit), shown on /diagnostics and on the latched
+``controller_mode``; an unknown mode is rejected with a reason and changes nothing."""
+from __future__ import annotations
+
+import math
+
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.srv import GetParameters, SetParameters
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float64, String
+
+from ros_harness import RosClient, start_stack, stop_all
+
+pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning")]
+
+RATE_LIMIT = 0.01  # mpc.input_rate_min/max [m^3/s per sample]
+TOLERANCE = 1e-9
+SETPOINT = 1.0  # from the steady state at 0.4 m: a ramp up, saturation, then the flow comes down
+
+
+def test_switch_nmpc_lmpc_nmpc_at_run_time(ros_env, tmp_path):
+    client = RosClient(ros_env)
+    samples: list[dict] = []  # the controller's per-sample status values
+    idle: list[dict] = []
+    flows: list[float] = []
+    modes: list[str] = []
+
+    def on_diagnostics(msg):
+        for status in msg.status:
+            if status.name == "/tank/controller":
+                values = {kv.key: kv.value for kv in status.values}
+                (samples if "t_s" in values else idle).append(values)
+
+    reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    latched = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    node = client.node
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, reliable)
+    node.create_subscription(Float64, "/tank/inlet_flow", lambda m: flows.append(m.data), reliable)
+    node.create_subscription(String, "/tank/controller_mode", lambda m: modes.append(m.data), latched)
+    set_client = node.create_client(SetParameters, "/tank/controller/set_parameters")
+    get_client = node.create_client(GetParameters, "/tank/controller/get_parameters")
+
+    def set_mode(value):
+        request = SetParameters.Request(parameters=[Parameter("mode", value=value).to_parameter_msg()])
+        (result,) = client.call(set_client, request).results
+        return result
+
+    def get_mode():
+        return client.call(get_client, GetParameters.Request(names=["mode"])).values[0].string_value
+
+    def connected(processes):
+        def ready():
+            for p in processes:
+                assert p.alive(), p.output()[-3000:]
+            return any(v.get("estimate_connected") == "True" and v.get("reference_source") == "setpoint" for v in idle)
+        client.spin_until(ready, 60, "the controller to have its setpoint and estimates")
+
+    stack = []
+    try:
+        # the valve holds the initial flow until the first command (the accelerated plant
+        # does not wait for its controller)
+        stack = start_stack(ros_env, tmp_path, rate=10.0, plant={"initial_level": 0.4, "command_timeout": 1000.0},
+                            reference={"scenario.reference_times": [0.0], "scenario.reference_levels": [SETPOINT]},
+                            before_plant=connected)
+
+        def count(mode=None):
+            return sum(1 for s in samples if mode is None or s["mode"] == mode)
+        client.spin_until(lambda: count() >= 3, 60, "3 samples")
+        assert get_mode() == "nmpc"
+        result = set_mode("lmpc")
+        assert result.successful, result.reason
+        client.spin_until(lambda: count("lmpc") >= 8, 30, "8 LMPC samples")
+        assert get_mode() == "lmpc"
+        result = set_mode("nmpc")
+        assert result.successful, result.reason
+        switched_back = len(samples)
+        client.spin_until(lambda: len(samples) - switched_back >= 4 and samples[-1]["mode"] == "nmpc", 30,
+                          "4 NMPC samples after the switch back")
+        rejected = set_mode("foo")
+        before_foo = len(samples)
+        assert get_mode() == "nmpc"
+        client.spin_until(lambda: len(samples) - before_foo >= 4, 30, "4 samples after 'foo'")
+        client.spin_until(lambda: len(flows) >= len(samples) and len(modes) >= 3, 5, "every command")
+        for p in stack:
+            assert p.alive(), p.output()[-3000:]
+    finally:
+        stop_all(stack)
+        client.close()
+
+    # the unknown mode: rejected with a reason naming the choices, nothing changed
+    assert not rejected.successful
+    assert "foo" in rejected.reason and "nmpc" in rejected.reason and "lmpc" in rejected.reason, rejected.reason
+    assert {s["mode"] for s in samples[before_foo:]} == {"nmpc"}
+    assert modes == ["nmpc", "lmpc", "nmpc"]  # latched controller_mode: one message per switch
+
+    # the switches on /diagnostics: nmpc... lmpc... nmpc..., a mode_event on the first sample of each
+    sequence = [s["mode"] for s in samples]
+    runs = [m for i, m in enumerate(sequence) if i == 0 or m != sequence[i - 1]]
+    assert runs == ["nmpc", "lmpc", "nmpc"], sequence
+    events = [(i, s["mode_event"]) for i, s in enumerate(samples) if "mode_event" in s]
+    first_lmpc = sequence.index("lmpc")
+    first_nmpc_again = sequence.index("nmpc", first_lmpc)
+    assert events == [(first_lmpc, "switched nmpc -> lmpc"), (first_nmpc_again, "switched lmpc -> nmpc")]
+    # both controllers solved at every sample after the first (no fallback caused by a switch)
+    assert all(s["status"] == "optimal" for s in samples[1:]), [s["status"] for s in samples]
+
+    # bumpless: each command within the rate limit of the flow applied over the past sample ...
+    for i, s in enumerate(samples):
+        u, u_prev = float(s["inlet_flow_m3s"]), float(s["previous_input_m3s"])
+        assert abs(u - u_prev) <= RATE_LIMIT + TOLERANCE, (i, s["mode"], u, u_prev)
+    # ... and of the previous command, as published on inlet_flow (the same numbers)
+    assert [float(s["inlet_flow_m3s"]) for s in samples] == flows[:len(samples)]
+    steps = [b - a for a, b in zip(flows, flows[1:])]
+    around = {i - 1 for i in (first_lmpc, first_nmpc_again)} | {first_lmpc, first_nmpc_again}
+    print(f"flows: {[round(u, 5) for u in flows]}")
+    print(f"steps at the switches: {[round(steps[i - 1], 6) for i in sorted(around) if i >= 1]}; "
+          f"largest step {max(abs(d) for d in steps):.6f}")
+    assert all(abs(steps[i - 1]) <= RATE_LIMIT + TOLERANCE for i in around if i >= 1)
+    assert max(abs(d) for d in steps) <= RATE_LIMIT + TOLERANCE
+    # the loop really moved the flow while switching: the ramp up and the way down
+    assert max(flows) >= 0.09 and any(d < -1e-4 for d in steps[first_lmpc:])
+    assert all(math.isfinite(u) and 0.0 <= u <= 0.1 for u in flows)
