@@ -13,6 +13,7 @@ from tank_bringup_scripts.cli import add_configuration_arguments, parse_configur
 from tank_bringup_scripts.closed_loop import MODES, run_closed_loop
 from tank_bringup_scripts.metrics import compute_metrics, metrics_table
 from tank_bringup_scripts.plotting import plot_results
+from tank_mpc.nmpc import SOLVERS
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -20,7 +21,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--mode", choices=MODES, default="nmpc", help="controller")
     parser.add_argument("--csv", metavar="FILE", help="write the closed-loop trajectory")
     parser.add_argument("--png", metavar="FILE", help="draw the paper's figure")
-    parser.add_argument("--nmpc-solver", choices=("sqp", "ipopt"), default="sqp")
+    parser.add_argument("--nmpc-solver", choices=SOLVERS, default="sqp",
+                        help="sqp (SQP + qpOASES; N <= 20), fatrop (long horizons), ipopt")
     add_configuration_arguments(parser)
     return parser
 

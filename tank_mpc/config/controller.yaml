@@ -16,7 +16,7 @@
       level_slack_weight_linear: 1000.0     # rho_1 [1/m]
       level_slack_weight_quadratic: 100.0   # rho_2 [1/m^2]
     nmpc:
-      solver: sqp                     # sqp (SQP + qpOASES) | ipopt; read-only
+      solver: sqp                     # sqp (SQP + qpOASES, N <= 20) | fatrop (long horizons) | ipopt; read-only
       max_iterations: 100
       tolerance: 1.0e-10
     lmpc:

@@ -68,7 +68,7 @@ _RANGES = {"N": (1, 1000), "nmpc_max_iter": (1, 100000), "lmpc_max_iter": (1, 10
 
 CONTROLLER_SPECS = [
     ParameterSpec("mode", "controller: nmpc | lmpc (switchable at run time)", choices=MODES),
-    ParameterSpec("nmpc.solver", "NMPC solver: sqp | ipopt", read_only=True, choices=SOLVERS),
+    ParameterSpec("nmpc.solver", "NMPC solver: sqp (SQP + qpOASES, fastest for N <= 20) | fatrop (structure-exploiting, for long horizons) | ipopt", read_only=True, choices=SOLVERS),
     ParameterSpec("estimate_timeout", "an estimate older than this is stale [s]", minimum=1e-3),
     ParameterSpec("estimate_wait", "wall seconds a sample waits for its estimate", minimum=0.0, maximum=60.0),
 ] + [ParameterSpec(name, _DESCRIPTIONS[attr], *_RANGES.get(attr, (None, None))) for attr, (name, _) in SETTING_NAMES.items()]

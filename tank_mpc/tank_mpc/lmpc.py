@@ -13,9 +13,10 @@ the interface: v = (u_0, dx_1, s_1, ..., u_{N-1}, dx_N, s_N)::
 The input is scaled, u_k = q_span * v_u (q_span = q_max - q_min), so that all
 variables are O(1) and OSQP converges in few iterations.
 P and A are constant (they hold only a_d, b_d and the weights) and are
-factorised once; each sample only q, l and u change (x_0, u_{-1}, d, r_k). The
-solution is polished (exact active set) and OSQP warm-starts from the previous
-one.
+factorised once; each sample only q, l and u change (x_0, u_{-1}, d, r_k), and
+only their entries that depend on the sample are written (into copies of
+constant templates). The solution is polished (exact active set) and OSQP
+warm-starts from the previous one.
 """
 from __future__ import annotations
 
@@ -79,6 +80,19 @@ class LMPC(RecedingHorizonController):
             verbose=False, eps_abs=st.lmpc_tol, eps_rel=st.lmpc_tol, max_iter=st.lmpc_max_iter,
             polishing=True, warm_starting=True, adaptive_rho=True,
         )
+        self._templates(params)
+
+    def _templates(self, p: TankParameters) -> None:
+        """The constant parts of q, l, u and the indices of the entries that change."""
+        N, m, st, inf = self.N, self.model, self.settings, np.inf
+        q = np.zeros(3 * N)
+        q[self._isl] = st.rho_1
+        self._q_template = q * self._scale
+        self._q_ref_gain = -2.0 * st.Q_x * self._scale[self._ix[: N - 1]]  # times (r_{k+1} - h_L)
+        self._q_rate_gain = -2.0 * st.Q_u * self._scale[self._iu[0]]  # times u_{-1}
+        self._l_template = np.tile([0.0, st.dq_min, st.h_min - m.h_L, -inf, p.q_min, 0.0], N)
+        self._u_template = np.tile([0.0, st.dq_max, inf, st.h_max - m.h_L, p.q_max, inf], N)
+        self._dyn_rows = np.arange(0, self._rows_per_stage * N, self._rows_per_stage)
 
     def predict(self, x0: float, inputs: np.ndarray, d: float) -> np.ndarray:
         m = self.model
@@ -91,22 +105,18 @@ class LMPC(RecedingHorizonController):
         self._solver.warm_start(x=np.zeros(3 * self.N), y=np.zeros(self._A.shape[0]))
 
     def _vectors(self, x0: float, u_prev: float, d: float, r: np.ndarray) -> tuple[np.ndarray, ...]:
-        N, m, st, p = self.N, self.model, self.settings, self.params
-        q = np.zeros(3 * N)
-        q[self._ix[: N - 1]] = -2.0 * st.Q_x * (r[1:] - m.h_L)
-        q[self._iu[0]] = -2.0 * st.Q_u * u_prev
-        q[self._isl] = st.rho_1
-        inf = np.inf
-        l = np.empty(self._A.shape[0])
-        u = np.empty(self._A.shape[0])
-        c = m.b_d * (d - m.q_L)
-        for k in range(N):
-            i = self._rows_per_stage * k
-            dyn = c + (m.a_d * (x0 - m.h_L) if k == 0 else 0.0)
-            shift = u_prev if k == 0 else 0.0
-            l[i:i + 6] = [dyn, st.dq_min + shift, st.h_min - m.h_L, -inf, p.q_min, 0.0]
-            u[i:i + 6] = [dyn, st.dq_max + shift, inf, st.h_max - m.h_L, p.q_max, inf]
-        return q * self._scale, l, u
+        """q (scaled), l, u of this sample: dynamics rows b_d*(d - q_L) (+ a_d*dx_0 at k = 0),
+        the k = 0 rate row shifted by u_prev, the tracking and rate terms of q."""
+        m = self.model
+        q = self._q_template.copy()
+        q[self._ix[: self.N - 1]] = self._q_ref_gain * (r[1:] - m.h_L)
+        q[self._iu[0]] = self._q_rate_gain * u_prev
+        l, u = self._l_template.copy(), self._u_template.copy()
+        l[self._dyn_rows] = u[self._dyn_rows] = m.b_d * (d - m.q_L)
+        l[0] = u[0] = l[0] + m.a_d * (x0 - m.h_L)
+        l[1] += u_prev
+        u[1] += u_prev
+        return q, l, u
 
     def _solve(self, x0: float, u_prev: float, d: float, r: np.ndarray) -> MPCSolution | None:
         q, l, u = self._vectors(x0, u_prev, d, r)

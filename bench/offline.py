@@ -1,0 +1,157 @@
+"""The offline measurements: controllers, solution quality, do-mpc, estimators, scaling.
+
+Problem sets (N from the controller settings):
+
+* ``closed_loop``: the paper's closed loop of the controller, replayed ``runs``
+  times in order, each pass on a newly built controller (warm-started sequence;
+  the first pass reproduces the closed loop's inputs, checked);
+* ``random_cold``: ``n_random`` random states, ``reset()`` before each solve;
+* ``random_warm``: the same states solved in order without reset.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import partial
+from typing import Any, Callable
+
+import numpy as np
+
+from bench.dompc_reference import DoMpcNMPC
+from bench.estimators import estimator_figures
+from bench.problems import Problem, closed_loop_problems, random_problems
+from bench.reference import deviation, lmpc_reference, nmpc_reference, reference_record
+from bench.scaling import scaling_figures
+from bench.timing import SolveRecord, repeat_sequence, solve_sequence, summary
+from tank_bringup_scripts.closed_loop import MODES, ClosedLoopResult, make_controller
+from tank_bringup_scripts.scenario import Scenario
+from tank_estimator.filters import EstimatorTuning
+from tank_mpc.settings import MPCSettings
+from tank_plant.model import TankParameters
+
+WALL = "perf_counter around controller.solve()"
+SOLVER = "MPCSolution.solve_time (solver call only)"
+REFERENCES: dict[str, Callable[[TankParameters, MPCSettings], Any]] = {"nmpc": nmpc_reference, "lmpc": lmpc_reference}
+REFERENCE_NAMES = {"nmpc": "IPOPT tol 1e-12", "lmpc": "same QP in qpOASES (exact active set)"}
+
+
+@dataclass
+class Context:
+    """What every measurement needs; ``problems`` and ``records`` fill up as it goes
+    (problems[mode][set], records[mode][set], closed_loop[mode])."""
+
+    params: TankParameters
+    settings: MPCSettings
+    tuning: EstimatorTuning
+    scenario: Scenario
+    runs: int
+    n_random: int
+    seed: int
+    horizons: list[int]
+    scaling_duration: float
+    results: dict[str, Any]
+    nmpc_solver: str = "sqp"
+    problems: dict[str, dict[str, list[Problem]]] = field(default_factory=dict)
+    records: dict[str, dict[str, SolveRecord]] = field(default_factory=dict)
+    closed_loop: dict[str, ClosedLoopResult] = field(default_factory=dict)
+
+    def figure(self, name: str, samples: Any, **meta: Any) -> None:
+        self.results["figures"][name] = summary(samples, **meta)
+
+
+def _describe(problem_set: str, ctx: Context) -> str:
+    if problem_set == "closed_loop":
+        return f"paper closed loop, {ctx.runs} passes x {ctx.scenario.samples(ctx.params)} samples, warm"
+    order = "reset before each" if problem_set.endswith("cold") else "warm sequence"
+    return f"{ctx.n_random} random states (seed {ctx.seed}), {order}"
+
+
+def _record_figures(ctx: Context, mode: str, problem_set: str, record: SolveRecord) -> None:
+    problems = _describe(problem_set, ctx)
+    ctx.figure(f"{mode}.{problem_set}.wall", record.wall, method=WALL, problems=problems, failures=record.failures)
+    ctx.figure(f"{mode}.{problem_set}.solver", record.solver, method=SOLVER, problems=problems)
+
+
+def measure_controllers(ctx: Context) -> None:
+    """Solve time of both controllers on every problem set."""
+    random_set = random_problems(ctx.n_random, ctx.settings.N, ctx.seed)
+    for mode in MODES:
+        problems, result = closed_loop_problems(mode, ctx.scenario, ctx.params, ctx.settings, ctx.tuning,
+                                                ctx.nmpc_solver)
+        ctx.closed_loop[mode] = result
+        ctx.problems[mode] = {"closed_loop": problems, "random_cold": random_set, "random_warm": random_set}
+        build = partial(make_controller, mode, ctx.params, ctx.settings, ctx.nmpc_solver)
+        controller = build()
+        records = {"closed_loop": repeat_sequence(build, problems, ctx.runs),
+                   "random_cold": solve_sequence(controller, random_set, cold=True),
+                   "random_warm": solve_sequence(controller, random_set, cold=False)}
+        ctx.records[mode] = records
+        for problem_set, record in records.items():
+            _record_figures(ctx, mode, problem_set, record)
+        replay = np.abs(np.asarray(records["closed_loop"].u0[:len(problems)]) - result.inlet_flow).max()
+        ctx.results["figures"][f"{mode}.closed_loop.wall"]["replay_max_deviation_m3s"] = float(replay)
+
+
+def measure_accuracy(ctx: Context) -> None:
+    """First moves of both controllers against their tightly converged references."""
+    for mode in MODES:
+        reference = REFERENCES[mode](ctx.params, ctx.settings)
+        by_problems: dict[int, SolveRecord] = {}
+        for problem_set, problems in ctx.problems[mode].items():
+            key = id(problems)
+            if key not in by_problems:
+                by_problems[key] = reference_record(reference, problems)
+            ctx.results["accuracy"][f"{mode}.{problem_set}"] = {
+                "reference": REFERENCE_NAMES[mode], **deviation(ctx.records[mode][problem_set], by_problems[key])}
+
+
+def _dompc_record(dompc: DoMpcNMPC, problems: list[Problem], passes: int, cold: bool) -> dict[str, list]:
+    out: dict[str, list] = {"wall": [], "solver": [], "u0": [], "success": []}
+    for _ in range(passes):
+        dompc.reset()
+        for problem in problems:
+            if cold:
+                dompc.reset()
+            step = dompc.solve(problem)
+            for name in out:
+                out[name].append(getattr(step, name))
+    return out
+
+
+def measure_dompc(ctx: Context) -> None:
+    """do-mpc on the NMPC's closed-loop (warm, its own warm start) and random-cold
+    problems; median time ratios to ours and the largest first-move difference."""
+    dompc = DoMpcNMPC(ctx.params, ctx.settings)
+    sets = {"closed_loop": (ctx.runs, False), "random_cold": (1, True)}
+    for problem_set, (passes, cold) in sets.items():
+        ours = ctx.records["nmpc"][problem_set]
+        theirs = _dompc_record(dompc, ctx.problems["nmpc"][problem_set], passes, cold)
+        problems = _describe(problem_set, ctx)
+        failures = len(theirs["success"]) - sum(theirs["success"])
+        ctx.figure(f"dompc.{problem_set}.wall", theirs["wall"], method="perf_counter around mpc.make_step()",
+                   problems=problems, failures=failures)
+        ctx.figure(f"dompc.{problem_set}.solver", theirs["solver"], method="IPOPT t_wall_total (record_time)",
+                   problems=problems)
+        diff = np.abs(np.asarray(theirs["u0"]) - np.asarray(ours.u0))
+        no_slack = diff[~np.asarray(ours.slack)]
+        ctx.results["ratios"][f"dompc_over_nmpc.{problem_set}"] = {
+            "wall_median_ratio": float(np.median(theirs["wall"]) / np.median(ours.wall)),
+            "solver_median_ratio": float(np.median(theirs["solver"]) / np.median(ours.solver)),
+            "max_abs_u0_difference": float(diff.max()),
+            "max_abs_u0_difference_no_slack": float(no_slack.max()) if no_slack.size else None,
+            "problems_with_slack": int(diff.size - no_slack.size), "n": int(diff.size), "dompc_failures": failures,
+            "level_bounds": "soft: set_nl_cons(soft_constraint=True, penalty_term_cons=rho_1) on x_{k+1}",
+        }
+
+
+def measure_estimators(ctx: Context) -> None:
+    ctx.results["figures"].update(estimator_figures(ctx.closed_loop, ctx.params, ctx.tuning, ctx.runs))
+
+
+def measure_scaling(ctx: Context) -> None:
+    scenario = ctx.scenario.with_overrides(duration=min(ctx.scaling_duration, ctx.scenario.duration))
+    ctx.results["scaling"] = scaling_figures(ctx.horizons, scenario, ctx.params, ctx.settings, ctx.tuning)
+
+
+#: The offline steps in order (each a function of the context).
+STEPS: tuple[Callable[[Context], None], ...] = (
+    measure_controllers, measure_accuracy, measure_dompc, measure_estimators, measure_scaling)

@@ -1,0 +1,228 @@
+"""Targets, machine information and the two outputs: results.json and results.md."""
+from __future__ import annotations
+
+import json
+import operator
+import os
+import platform
+import sys
+from dataclasses import dataclass
+from importlib import metadata
+from typing import Any, Callable
+
+#: Problem set that the targets are stated for (the operating case); the others are reported too.
+PRIMARY_SET = "closed_loop"
+MS = 1e3
+
+
+@dataclass(frozen=True)
+class Target:
+    """``value(results)`` compared with ``threshold`` by ``op`` ("<=" or ">=" or "==")."""
+
+    name: str
+    description: str
+    section: str  # "figures", "accuracy" or "ratios"
+    key: str
+    field: str
+    op: str
+    threshold: float
+    unit: str = "s"
+
+    def value(self, results: dict[str, Any]) -> float | None:
+        entry = results[self.section].get(self.key)
+        return None if entry is None else entry[self.field]
+
+    def evaluate(self, results: dict[str, Any]) -> dict[str, Any]:
+        value = self.value(results)
+        ops: dict[str, Callable[[float, float], bool]] = {"<=": operator.le, ">=": operator.ge, "==": operator.eq}
+        passed = value is not None and ops[self.op](value, self.threshold)
+        return {"name": self.name, "description": self.description, "value": value, "op": self.op,
+                "target": self.threshold, "unit": self.unit, "pass": bool(passed),
+                "primary": self.key.split(".")[1] == PRIMARY_SET if "." in self.key else True,
+                "source": f"{self.section}.{self.key}.{self.field}"}
+
+
+def targets() -> list[Target]:
+    """The brief's targets, on every problem set that has the figure."""
+    out = []
+    for problem_set in ("closed_loop", "random_cold", "random_warm"):
+        out += [
+            Target(f"nmpc_median[{problem_set}]", "NMPC median solve <= 0.5 ms (N=10)", "figures",
+                   f"nmpc.{problem_set}.wall", "median", "<=", 0.5e-3),
+            Target(f"nmpc_p99[{problem_set}]", "NMPC p99 solve <= 2 ms (N=10)", "figures",
+                   f"nmpc.{problem_set}.wall", "p99", "<=", 2e-3),
+            Target(f"nmpc_converged[{problem_set}]", "NMPC u0 within 1e-6 of IPOPT on every problem (0 violations)",
+                   "accuracy", f"nmpc.{problem_set}", "violations", "==", 0, unit="count"),
+            Target(f"lmpc_median[{problem_set}]", "LMPC median solve <= 0.1 ms", "figures",
+                   f"lmpc.{problem_set}.wall", "median", "<=", 0.1e-3),
+        ]
+        if problem_set != "random_warm":
+            out.append(Target(f"nmpc_vs_dompc[{problem_set}]", "NMPC >= 10x faster than do-mpc (median wall ratio)",
+                              "ratios", f"dompc_over_nmpc.{problem_set}", "wall_median_ratio", ">=", 10.0,
+                              unit="x"))
+    return out
+
+
+def attach_targets(results: dict[str, Any]) -> None:
+    """Evaluate every target into ``results['targets']`` and mark its figure."""
+    results["targets"] = []
+    for target in targets():
+        outcome = target.evaluate(results)
+        results["targets"].append(outcome)
+        entry = results[target.section].get(target.key)
+        if entry is not None:
+            entry.setdefault("targets", {})[target.field if target.section == "figures" else target.name] = {
+                "op": target.op, "target": target.threshold, "pass": outcome["pass"]}
+
+
+def _version(distribution: str) -> str | None:
+    try:
+        return metadata.version(distribution)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as handle:
+            for line in handle:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def machine_info() -> dict[str, Any]:
+    return {
+        "nproc": os.cpu_count(),
+        "usable_cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        "cpu": _cpu_model(), "platform": platform.platform(), "python": sys.version.split()[0],
+        "versions": {name: _version(name) for name in ("casadi", "osqp", "numpy", "scipy", "do-mpc")},
+        "env": {name: os.environ.get(name) for name in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE", "OMP_NUM_THREADS")},
+        "loadavg_start": list(os.getloadavg()),
+    }
+
+
+def write_json(results: dict[str, Any], path: str) -> None:
+    with open(path, "w") as handle:
+        json.dump(results, handle, indent=2, sort_keys=False)
+        handle.write("\n")
+
+
+# -- Markdown -----------------------------------------------------------------------------------------------
+
+def _ms(value: float | None) -> str:
+    return "-" if value is None else f"{value * MS:.3f}"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"] + \
+        ["| " + " | ".join(row) + " |" for row in rows]
+
+
+def _figure_rows(results: dict[str, Any]) -> list[list[str]]:
+    rows = []
+    for name, fig in results["figures"].items():
+        if fig.get("unit") != "s":
+            continue
+        marks = " ".join(f"{stat}{t['op']}{_ms(t['target'])}:{'PASS' if t['pass'] else 'MISS'}"
+                         for stat, t in fig.get("targets", {}).items())
+        rows.append([name, str(fig["n"]), _ms(fig["median"]), _ms(fig["p99"]), _ms(fig["max"]),
+                     str(fig.get("failures", "")), marks])
+    return rows
+
+
+def _accuracy_rows(results: dict[str, Any]) -> list[list[str]]:
+    return [[name, a["reference"], str(a["n"]), f"{a['max_abs_u0_deviation']:.1e}", str(a["violations"]),
+             str(a["failures"]), str(a["reference_failures"])] for name, a in results["accuracy"].items()]
+
+
+def _ratio_rows(results: dict[str, Any]) -> list[list[str]]:
+    rows = []
+    for name, r in results["ratios"].items():
+        no_slack = r["max_abs_u0_difference_no_slack"]
+        rows.append([name, str(r["n"]), f"{r['wall_median_ratio']:.1f}", f"{r['solver_median_ratio']:.1f}",
+                     f"{r['max_abs_u0_difference']:.1e}", "-" if no_slack is None else f"{no_slack:.1e}",
+                     str(r["problems_with_slack"]), str(r["dompc_failures"])])
+    return rows
+
+
+def _scaling_rows(results: dict[str, Any]) -> list[list[str]]:
+    rows = []
+    for name, s in results["scaling"].items():
+        cells = [f"{_ms(s['per_N'][str(N)]['median'])} / {_ms(s['per_N'][str(N)]['p99'])}" for N in s["horizons"]]
+        fails = sum(s["per_N"][str(N)]["failures"] for N in s["horizons"])
+        rows.append([name] + cells + [f"{s['growth_exponent']:.2f}",
+                                      ", ".join(f"{e:.2f}" for e in s["local_exponents"]), str(fails)])
+    return rows
+
+
+def _scaling_problems(results: dict[str, Any]) -> str:
+    return next(iter(results["scaling"].values()))["problems"] if results["scaling"] else "not run"
+
+
+def _target_rows(results: dict[str, Any]) -> list[list[str]]:
+    rows = []
+    for t in results["targets"]:
+        scale = MS if t["unit"] == "s" else 1.0
+        unit = "ms" if t["unit"] == "s" else t["unit"]
+        value = "-" if t["value"] is None else f"{t['value'] * scale:.4g}"
+        rows.append([t["name"] + ("" if t["primary"] else " (secondary)"), t["description"],
+                     f"{value} {unit}", f"{t['op']} {t['target'] * scale:.4g} {unit}", "PASS" if t["pass"] else "MISS"])
+    return rows
+
+
+def _stdout_lines(results: dict[str, Any]) -> list[str]:
+    out = results.get("solver_stdout")
+    if not out or not out["lines"]:
+        return []
+    errors = "; ".join(out["distinct_errors"]) or "none"
+    return [f"Solver output on stdout during the offline part (kept out of this report): {out['lines']} lines, "
+            f"{out['qpoases_error_lines']} qpOASES error lines ({errors}).", ""]
+
+
+def _ros_lines(results: dict[str, Any]) -> list[str]:
+    ros = results.get("ros", {})
+    if ros.get("status") == "not measured":
+        return ["ROS part: not measured (no bench/ros_bench.py)."]
+    if ros.get("status") == "skipped":
+        return ["ROS part: skipped (--skip-ros)."]
+    if ros.get("status") == "failed":
+        return [f"ROS part: FAILED ({ros['error']})."]
+    return ["ROS part: measured by bench/ros_bench.py, see section `ros` of results.json."]
+
+
+def markdown(results: dict[str, Any]) -> str:
+    """The short human-readable report (times in ms)."""
+    m = results["machine"]
+    v = m["versions"]
+    horizons = next(iter(results["scaling"].values()))["horizons"] if results["scaling"] else []
+    lines = [
+        "# Tank MPC benchmark (offline)", "",
+        f"Machine: {m['nproc']} CPUs ({m['cpu']}), Python {m['python']}, casadi {v['casadi']}, osqp {v['osqp']}, "
+        f"do-mpc {v['do-mpc']}. Offline part took {results['offline_elapsed_s']:.0f} s (whole run "
+        f"{results['elapsed_s']:.0f} s); 1-min load average {m['loadavg_start'][0]:.2f} at the start, "
+        f"{m['loadavg_after_offline'][0]:.2f} after the offline part (other work on the machine slows and "
+        "spreads the times).", "",
+        f"NMPC solver of the main figures: `{results['config']['nmpc_solver']}`, N = {results['config']['N']}.", "",
+        "Times in ms. `.wall`: perf_counter around `controller.solve()` (do-mpc: `make_step()`); "
+        "`.solver`: `MPCSolution.solve_time`, the solver call alone (do-mpc: IPOPT `t_wall_total`). "
+        "Targets apply to the paper closed loop; the random sets are reported against them too (secondary).", "",
+        "## Targets", ""] + _table(["target", "what", "value", "target", "result"], _target_rows(results)) + [
+        "", "## Solve and update times", ""] + _table(
+        ["figure", "n", "median", "p99", "max", "failures", "targets"], _figure_rows(results)) + [
+        "", "## First move vs tightly converged reference", ""] + _table(
+        ["controller.set", "reference", "n", "max abs du0 [m3/s]", "violations (>1e-6 or failed)", "fallbacks",
+         "reference failures"], _accuracy_rows(results)) + [
+        "", "## do-mpc (IPOPT defaults) vs ours (NMPC)", "",
+        "Same Euler model and level floor, cost (lterm + set_rterm), input bounds, rate bounds as hard "
+        "set_nl_cons; level bounds soft: set_nl_cons(soft_constraint=True, penalty_term_cons=rho_1) on the "
+        "predicted level (linear penalty only, no rho_2 term), reference and disturbance as tvp; closed loop: "
+        "do-mpc's own warm start, random: initial guess reset before each.", ""] + _table(
+        ["set", "n", "median ratio wall", "median ratio solver", "max abs du0", "max abs du0 w/o slack",
+         "problems with slack", "do-mpc failures"], _ratio_rows(results)) + [
+        "", f"## Scaling with the horizon ({_scaling_problems(results)}; solver call, median / p99 ms)", ""] + _table(
+        ["controller"] + [f"N={N}" for N in horizons] + ["growth exponent", "local exponents", "failures"],
+        _scaling_rows(results)) + ["", *_stdout_lines(results), *_ros_lines(results), ""]
+    return "\n".join(lines)

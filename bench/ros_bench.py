@@ -1,0 +1,207 @@
+"""The ROS 2 part of the benchmark: the graph's wall time in lockstep, the real-time
+loop's latency and timer jitter, each node's memory, and a fleet of tanks.
+
+Every measurement starts real node processes in a ROS domain of its own with
+localhost-only discovery, and stops them (SIGINT, then SIGKILL).
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import psutil
+import yaml
+
+DOMAIN_BASE = 60
+NODE_MODULES = {
+    "plant": "tank_plant.plant_node",
+    "estimator": "tank_estimator.estimator_node",
+    "controller": "tank_mpc.controller_node",
+    "reference_publisher": "tank_bringup_scripts.reference_publisher",
+}
+LATENCY_SAMPLE_TIME = 0.1  # s: a fast loop, to get many samples in little time
+LATENCY_DURATION = 60.0  # s of wall time
+FLEET_SIZES = (1, 5, 10, 20)
+FLEET_DURATION = 16.0  # s of wall time once every tank runs
+
+
+def _env(domain: int) -> dict[str, str]:
+    env = dict(os.environ)
+    env.update(ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+               FASTDDS_BUILTIN_TRANSPORTS="UDPv4", PYTHONUNBUFFERED="1")
+    return env
+
+
+def _start(module: str, ros_args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", module, "--ros-args", *ros_args], env=env,
+                            stdout=open(log, "w"), stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def _stop(processes: list[subprocess.Popen]) -> None:
+    for p in processes:
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    for p in processes:
+        try:
+            p.wait(5.0)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def _distribution(values, unit_scale: float = 1.0) -> dict:
+    v = np.asarray(values, dtype=float) * unit_scale
+    if v.size == 0:
+        return {"n": 0, "median": None, "p99": None, "max": None}
+    return {"n": int(v.size), "median": float(np.median(v)), "p99": float(np.percentile(v, 99)), "max": float(v.max())}
+
+
+def lockstep_wall_time(mode: str, domain: int) -> float:
+    """Wall seconds of ``run --clock lockstep`` for the paper scenario, start-up included."""
+    start = time.monotonic()
+    subprocess.run([sys.executable, "-m", "tank_bringup_scripts.run", "--mode", mode, "--clock", "lockstep",
+                    "--quiet", "--domain-id", str(domain)], env=_env(domain), check=True,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return time.monotonic() - start
+
+
+class Observer:
+    """An rclpy node in this process timing the arrival of levels and flows."""
+
+    def __init__(self, domain: int, namespaces: list[str]) -> None:
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from std_msgs.msg import Float64
+
+        from tank_plant.ros_interface import DATA_QOS
+
+        self.rclpy = rclpy
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain)
+        self.node = rclpy.create_node("bench_observer", context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.arrivals: dict[str, dict[str, list[float]]] = {ns: {"level": [], "inlet_flow": []} for ns in namespaces}
+        for ns in namespaces:
+            for topic in ("level", "inlet_flow"):
+                self.node.create_subscription(Float64, f"{ns}/{topic}",
+                                              lambda _msg, ns=ns, topic=topic: self.arrivals[ns][topic].append(time.perf_counter()),
+                                              DATA_QOS)
+
+    def spin_for(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.01)
+
+    def close(self) -> None:
+        self.node.destroy_node()
+        self.rclpy.try_shutdown(context=self.context)
+
+
+def loop_latencies(levels: list[float], flows: list[float], window: float) -> tuple[list[float], int]:
+    """Latency from each measurement to the first flow after it (within ``window``
+    seconds), and how many measurements got no flow in time (missed deadlines)."""
+    flows = np.asarray(flows)
+    latencies, missed = [], 0
+    for t in levels:
+        later = flows[(flows > t) & (flows <= t + window)]
+        if later.size:
+            latencies.append(float(later[0] - t))
+        else:
+            missed += 1
+    return latencies, missed
+
+
+def _params_file(directory: Path, sample_time: float) -> Path:
+    path = directory / "bench.yaml"
+    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": {"sample_time": sample_time}}}))
+    return path
+
+
+def realtime_loop(domain: int, work: Path) -> dict:
+    """Latency from a published measurement to the published flow, timer jitter, and RSS."""
+    env = _env(domain)
+    params = ["--params-file", str(_params_file(work, LATENCY_SAMPLE_TIME))]
+    observer = Observer(domain, ["/tank"])
+    processes = {name: _start(module, params, env, work / f"{name}.log") for name, module in NODE_MODULES.items()}
+    try:
+        observer.spin_for(5.0)  # warm-up: discovery, first samples, solver caches
+        rss_warm = {n: psutil.Process(p.pid).memory_info().rss for n, p in processes.items()}
+        for key in observer.arrivals["/tank"]:
+            observer.arrivals["/tank"][key].clear()
+        observer.spin_for(LATENCY_DURATION)
+        rss_end = {n: psutil.Process(p.pid).memory_info().rss for n, p in processes.items()}
+    finally:
+        _stop(list(processes.values()))
+        observer.close()
+    arrivals = observer.arrivals["/tank"]
+    latencies, missed = loop_latencies(arrivals["level"], arrivals["inlet_flow"], LATENCY_SAMPLE_TIME / 2)
+    jitter_plant = np.abs(np.diff(arrivals["level"]) - LATENCY_SAMPLE_TIME)
+    jitter_controller = np.abs(np.diff(arrivals["inlet_flow"]) - LATENCY_SAMPLE_TIME)
+    return {
+        "sample_time_s": LATENCY_SAMPLE_TIME, "samples": len(arrivals["level"]), "missed_deadlines": missed,
+        "latency_s": _distribution(latencies), "plant_timer_jitter_s": _distribution(jitter_plant),
+        "controller_timer_jitter_s": _distribution(jitter_controller),
+        "rss_after_warmup_mb": {n: v / 2**20 for n, v in rss_warm.items()},
+        "rss_end_mb": {n: v / 2**20 for n, v in rss_end.items()},
+    }
+
+
+def fleet(k: int, domain: int, work: Path) -> dict:
+    """``k`` tanks in real time (T_s = 2 s), each its own namespace and one composed process."""
+    env = _env(domain)
+    namespaces = [f"/tank{i}" for i in range(k)]
+    observer = Observer(domain, namespaces)
+    t0 = time.monotonic()
+    processes = [_start("tank_bringup_scripts.composed", ["-r", f"__ns:={ns}"], env, work / f"fleet{k}_{i}.log")
+                 for i, ns in enumerate(namespaces)]
+    try:
+        deadline = time.monotonic() + 180.0
+        while any(not observer.arrivals[ns]["inlet_flow"] for ns in namespaces):
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"fleet of {k}: not every tank published a flow within 180 s")
+            observer.spin_for(0.2)
+        startup = time.monotonic() - t0
+        for ns in namespaces:
+            for key in observer.arrivals[ns]:
+                observer.arrivals[ns][key].clear()
+        observer.spin_for(FLEET_DURATION)
+        rss = [psutil.Process(p.pid).memory_info().rss / 2**20 for p in processes]
+    finally:
+        _stop(processes)
+        observer.close()
+    latencies, missed, samples = [], 0, 0
+    for ns in namespaces:
+        a = observer.arrivals[ns]
+        lat, miss = loop_latencies(a["level"][:-1], a["inlet_flow"], 1.0)
+        latencies += lat
+        missed += miss
+        samples += len(a["level"][:-1])
+    return {"tanks": k, "startup_s": startup, "samples": samples, "missed_deadlines": missed,
+            "latency_s": _distribution(latencies), "rss_per_process_mb": float(np.mean(rss))}
+
+
+def run(results: dict) -> None:
+    """Measure and store everything under ``results['ros']``."""
+    ros: dict = {}
+    with tempfile.TemporaryDirectory(prefix="tank_bench_") as tmp:
+        work = Path(tmp)
+        ros["lockstep_wall_time_s"] = {mode: lockstep_wall_time(mode, DOMAIN_BASE + i)
+                                       for i, mode in enumerate(("nmpc", "lmpc"))}
+        ros["realtime"] = realtime_loop(DOMAIN_BASE + 2, work)
+        ros["fleet"] = [fleet(k, DOMAIN_BASE + 3 + i, work) for i, k in enumerate(FLEET_SIZES)]
+    results["ros"] = ros
+
+
+if __name__ == "__main__":
+    import json
+
+    out: dict = {}
+    run(out)
+    print(json.dumps(out, indent=2))
