@@ -66,6 +66,9 @@ def targets() -> list[Target]:
 def attach_targets(results: dict[str, Any]) -> None:
     """Evaluate every target into ``results['targets']`` and mark its figure."""
     results["targets"] = []
+    from bench import ros_bench
+
+    results["targets"] += ros_bench.targets(results.get("ros", {}))
     for target in targets():
         outcome = target.evaluate(results)
         results["targets"].append(outcome)
@@ -190,7 +193,9 @@ def _ros_lines(results: dict[str, Any]) -> list[str]:
         return ["ROS part: skipped (--skip-ros)."]
     if ros.get("status") == "failed":
         return [f"ROS part: FAILED ({ros['error']})."]
-    return ["ROS part: measured by bench/ros_bench.py, see section `ros` of results.json."]
+    from bench import ros_bench
+
+    return ros_bench.markdown_lines(ros)
 
 
 def markdown(results: dict[str, Any]) -> str:
@@ -199,7 +204,7 @@ def markdown(results: dict[str, Any]) -> str:
     v = m["versions"]
     horizons = next(iter(results["scaling"].values()))["horizons"] if results["scaling"] else []
     lines = [
-        "# Tank MPC benchmark (offline)", "",
+        "# Tank MPC benchmark", "",
         f"Machine: {m['nproc']} CPUs ({m['cpu']}), Python {m['python']}, casadi {v['casadi']}, osqp {v['osqp']}, "
         f"do-mpc {v['do-mpc']}. Offline part took {results['offline_elapsed_s']:.0f} s (whole run "
         f"{results['elapsed_s']:.0f} s); 1-min load average {m['loadavg_start'][0]:.2f} at the start, "

@@ -205,3 +205,59 @@ if __name__ == "__main__":
     out: dict = {}
     run(out)
     print(json.dumps(out, indent=2))
+
+
+def _outcome(name: str, description: str, value: float | None, op: str, target: float, unit: str, source: str) -> dict:
+    passed = value is not None and (value <= target if op == "<=" else value >= target if op == ">=" else value == target)
+    return {"name": name, "description": description, "value": value, "op": op, "target": target, "unit": unit,
+            "pass": bool(passed), "primary": True, "source": f"ros.{source}"}
+
+
+def targets(ros: dict) -> list[dict]:
+    """The brief's targets for the ROS graph, in the format of :mod:`bench.report`."""
+    if "lockstep_wall_time_s" not in ros:
+        return []
+    out = [_outcome(f"lockstep_wall[{mode}]", "paper scenario through the ROS graph in lockstep, start-up included",
+                    wall, "<=", 10.0, "s wall", f"lockstep_wall_time_s.{mode}")
+           for mode, wall in ros["lockstep_wall_time_s"].items()]
+    rt = ros["realtime"]
+    out.append(_outcome("latency_p99", f"real time: measurement -> flow latency p99 (T_s = {rt['sample_time_s']} s)",
+                        rt["latency_s"]["p99"], "<=", 5e-3, "s", "realtime.latency_s.p99"))
+    for which in ("plant", "controller"):
+        out.append(_outcome(f"jitter_p99[{which}]", f"real time: {which} timer jitter p99",
+                            rt[f"{which}_timer_jitter_s"]["p99"], "<=", 5e-3, "s", f"realtime.{which}_timer_jitter_s.p99"))
+    for node, rss in rt["rss_end_mb"].items():
+        out.append(_outcome(f"rss[{node}]", f"RSS of the {node} node after warm-up and {LATENCY_DURATION:.0f} s",
+                            max(rss, rt["rss_after_warmup_mb"][node]), "<=", 150.0, "MB", f"realtime.rss_end_mb.{node}"))
+    biggest = max(ros["fleet"], key=lambda f: f["tanks"])
+    out.append(_outcome(f"fleet[{biggest['tanks']}]", f"{biggest['tanks']} tanks with NMPC in real time: missed samples",
+                        biggest["missed_deadlines"], "==", 0, "count", "fleet.missed_deadlines"))
+    return out
+
+
+def markdown_lines(ros: dict) -> list[str]:
+    """The ROS figures as Markdown (times in ms)."""
+    if "lockstep_wall_time_s" not in ros:
+        return []
+    rt = ros["realtime"]
+
+    def dist(d: dict) -> str:
+        return f"{d['median'] * 1e3:.2f} / {d['p99'] * 1e3:.2f} / {d['max'] * 1e3:.2f}" if d["n"] else "-"
+
+    lines = ["## ROS 2 graph", "",
+             "Lockstep paper scenario (run script, start-up included): "
+             + ", ".join(f"{m.upper()} {w:.1f} s" for m, w in ros["lockstep_wall_time_s"].items()) + " wall.", "",
+             f"Real time, T_s = {rt['sample_time_s']} s, {rt['samples']} samples, {rt['missed_deadlines']} missed "
+             "(no flow within T_s/2), times median / p99 / max in ms:", "",
+             "| figure | median / p99 / max [ms] |", "|---|---|",
+             f"| measurement -> flow latency | {dist(rt['latency_s'])} |",
+             f"| plant timer jitter | {dist(rt['plant_timer_jitter_s'])} |",
+             f"| controller timer jitter | {dist(rt['controller_timer_jitter_s'])} |", "",
+             "| node | RSS after warm-up [MB] | RSS at the end [MB] |", "|---|---|---|"]
+    lines += [f"| {n} | {rt['rss_after_warmup_mb'][n]:.1f} | {rt['rss_end_mb'][n]:.1f} |" for n in rt["rss_end_mb"]]
+    lines += ["", "Fleet (each tank one composed process, own namespace, T_s = 2 s, real time):", "",
+              "| tanks | start-up [s] | samples | missed | latency median / p99 / max [ms] | RSS per process [MB] |",
+              "|---|---|---|---|---|---|"]
+    lines += [f"| {f['tanks']} | {f['startup_s']:.1f} | {f['samples']} | {f['missed_deadlines']} | "
+              f"{dist(f['latency_s'])} | {f['rss_per_process_mb']:.0f} |" for f in ros["fleet"]]
+    return lines + [""]
