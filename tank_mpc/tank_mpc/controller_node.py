@@ -8,9 +8,10 @@ stamp meaning "from receipt"; the level holds between points) or a constant
 ``setpoint`` (std_msgs/Float64), whichever came last; solves; publishes
 ``inlet_flow`` [m^3/s], ``predicted_level`` and a status on ``/diagnostics``.
 
-The sample timer starts with the first estimate, so it runs in phase with the
-measurements; a sample whose estimate has not arrived yet waits for it at most
-``estimate_wait`` wall seconds. ``mode`` (nmpc | lmpc) switches at run time,
+The sample timer starts with the first estimate, a quarter of a sample ahead of
+the measurements: each sample falls due just before its estimate and is solved as
+soon as the estimate arrives (at most ``estimate_wait`` wall seconds later, else
+with the last one). ``mode`` (nmpc | lmpc) switches at run time,
 bumplessly: the new controller starts from the applied input under the same rate
 limit. Fallbacks, reported on /diagnostics: a failed solve applies the shifted
 previous plan (at most N samples), then the other controller, then holds the
@@ -50,6 +51,8 @@ from tank_plant.ros_interface import (
 MODES = ("nmpc", "lmpc")
 DESIGN_MODEL = {"nmpc": "nonlinear", "lmpc": "linear"}
 WATCHDOG_PERIOD = 0.005
+#: The sample timer fires this fraction of T_s before the estimate of the sample is due.
+SAMPLE_LEAD = 0.25
 #: As rclpy's own time source subscribes to /clock.
 CLOCK_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
 
@@ -238,8 +241,15 @@ class ControllerNode(Node):
         if self.clock_seen_ns is not None and now < self.clock_seen_ns:
             return  # the time source has not applied that /clock yet
         self.estimate.received_ns = max(self.estimate.received_ns, now)
-        self.sample_timer = self.create_timer(self.params.T_s, self._on_sample_timer)
+        # The sample timer runs SAMPLE_LEAD*T_s ahead of the estimates: each sample falls
+        # due just before its estimate, which is then solved the moment it arrives.
+        self.sample_timer = self.create_timer((1.0 - SAMPLE_LEAD) * self.params.T_s, self._on_first_tick)
         self._run_sample()
+
+    def _on_first_tick(self) -> None:
+        self.destroy_timer(self.sample_timer)
+        self.sample_timer = self.create_timer(self.params.T_s, self._on_sample_timer)
+        self._on_sample_timer()
 
     def _on_clock(self, msg: ClockMsg) -> None:
         if self.clock_seen_ns is None:

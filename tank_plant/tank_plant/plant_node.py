@@ -223,8 +223,8 @@ class PlantNode(Node):
         self._publish_clock()
         if self.t_ns == next_sample:
             self.k += 1
-            self._publish_sample()
-        self._check_stop()
+            if not self._check_stop():  # as in lockstep: no sample at the stop time
+                self._publish_sample()
 
     # -- start (accelerated and lockstep) ----------------------------------------------
     def _connected(self) -> bool:
