@@ -13,7 +13,10 @@ of the controller's active mode (``controller_mode``), ``level_estimate`` and
 Impossible data (NaN, inf, a level outside [0, h_max], a flow outside the input
 bounds) is rejected with a throttled warning and counted on ``/diagnostics``;
 the last good estimate is kept, and marked stale after ``stale_after`` seconds
-without a good measurement.
+without a good measurement. A sample whose level is rejected or missing is still
+predicted with its applied flow (no correction, nothing published), so no sample
+interval is skipped when measurements return; of several levels that arrive
+without an applied flow between them (duplicates, a burst) only the newest is used.
 """
 from __future__ import annotations
 
@@ -80,6 +83,8 @@ class EstimatorNode(Node):
         self.last_good_ns: int | None = None
         self.rejected_measurements = 0
         self.rejected_flows = 0
+        self.superseded_measurements = 0  # a newer level arrived before the applied flow of the older
+        self.predicted_samples = 0  # samples propagated without a measurement
         self.measurements = 0
         self._warned_at = 0.0
         self._last_problem = ""
@@ -122,6 +127,8 @@ class EstimatorNode(Node):
             self.rejected_flows += 1
             self._problem(f"rejected applied inlet flow {msg.data!r} (bounds [{p.q_min}, {p.q_max}] m^3/s)")
             return
+        if self.pending_flow is not None:  # the last sample's measurement never came: predict through it
+            self._predict(self.pending_flow)
         self.pending_flow = value
         if self.waiting is not None:
             y, _ = self.waiting
@@ -133,12 +140,15 @@ class EstimatorNode(Node):
         margin = self.values["measurement_margin"]
         if value is None or not -margin <= value <= self.params.h_max + margin:
             self.rejected_measurements += 1
-            self._problem(f"rejected measured level {msg.data!r} (outside [0, {self.params.h_max}] m)")
+            self._problem(f"rejected measured level {msg.data!r}: not a finite level in "
+                          f"[{-margin}, {self.params.h_max + margin}] m")
+            if self.pending_flow is not None:  # its sample's flow: predict through the sample, no correction
+                self._predict(self.pending_flow)
             return
-        if self.waiting is not None:  # a second measurement without a flow: use the one waiting first
-            self._update(self.waiting[0])
-            self.waiting = None
         if self.pending_flow is None:
+            if self.waiting is not None:  # no flow since the last one (duplicates, a burst): the newer supersedes it
+                self.superseded_measurements += 1
+                self._problem("more than one measured level per applied flow: kept only the newest")
             self.waiting = (value, time.monotonic())
             return
         self._update(value)
@@ -150,6 +160,16 @@ class EstimatorNode(Node):
             self._update(y)
 
     # -- the update ----------------------------------------------------------------------
+    def _predict(self, flow: float) -> None:
+        """A sample without a usable measurement: propagate with its applied flow only (the
+        published estimate stays the last good one and ages towards stale)."""
+        self.pending_flow = None
+        if self.initialised:
+            for f in self.filters.values():
+                f.propagate(flow)
+            self.predicted_samples += 1
+        self.last_flow = flow
+
     def _update(self, y: float) -> None:
         flow = self.pending_flow if self.pending_flow is not None else self.last_flow
         self.pending_flow = None
@@ -201,7 +221,8 @@ class EstimatorNode(Node):
             {"active_design_model": self.active_model, "level_estimate_m": active.level,
              "disturbance_estimate_m3s": active.disturbance, "estimate_age_s": age, "stale": stale,
              "measurements": self.measurements, "rejected_measurements": self.rejected_measurements,
-             "rejected_inlet_flows": self.rejected_flows,
+             "rejected_inlet_flows": self.rejected_flows, "superseded_measurements": self.superseded_measurements,
+             "predicted_samples": self.predicted_samples,
              "inputs_connected": all(s.get_publisher_count() > 0 for s in self.inputs) and publishers_matched(self)},
         )
         self.pub_diagnostics.publish(diagnostic_array(self, status))

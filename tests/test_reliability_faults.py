@@ -1,0 +1,346 @@
+"""Faults with real processes: nodes killed with SIGKILL (and restarted), solver failures
+injected at run time, the run script stopped with SIGINT / SIGTERM / SIGKILL, the
+recorder killed.
+
+The single-node faults run a lockstep stack started node by node
+(:class:`LockstepStack`), the run-script faults ``python -m tank_bringup_scripts.run``
+in the test's domain, its children found with psutil before the fault.
+"""
+from __future__ import annotations
+
+import math
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+from std_msgs.msg import Float64
+
+from ros_harness import NodeProcess, wait_for
+from test_reliability_support import H_MAX, LockstepStack, Probe, assert_flows_safe
+
+pytestmark = pytest.mark.ros
+
+K_V = 0.075
+Q_0 = K_V * math.sqrt(0.4)  # the steady-state flow of h(0) = 0.4 m: the input before the first command
+WARN, ERROR, OK = 1, 2, 0
+
+
+@pytest.fixture
+def stack_factory(ros_env, tmp_path):
+    stacks = []
+
+    def make(**kw) -> LockstepStack:
+        stacks.append(LockstepStack(ros_env, tmp_path, **kw))
+        return stacks[-1]
+
+    yield make
+    for s in stacks:
+        s.close()
+
+
+# -- single nodes ------------------------------------------------------------------------------
+
+def test_estimator_killed_and_restarted(stack_factory):
+    """SIGKILL of the estimator while the tank fills towards 1.2 m: the controller keeps
+    commanding every sample, goes ERROR 'estimate stale' (after estimate_timeout = 5 s of
+    plant time) and moves at the rate limit to the flow that holds the reference; a new
+    estimator brings the level back to within 1 cm of the reference."""
+    stack = stack_factory(levels=[1.2])
+    wait_for(lambda: stack.levels()[-1] > 0.8, 120, "the level to pass 0.8 m")
+    killed_at = stack.samples()
+    stack.processes["estimator"].kill9()
+    t_kill = time.monotonic()
+    stack.wait_samples(killed_at + 12)
+    restarted_at = stack.samples()
+    t_restart = time.monotonic()
+    stack.restart("estimator", {"use_sim_time": True})
+
+    def settled():
+        levels = stack.levels()
+        return len(levels) > restarted_at + 10 and all(abs(h - 1.2) < 0.01 for h in levels[-10:])
+    wait_for(settled, 120, "the level back within 1 cm of 1.2 m for 10 samples")
+    back_at = stack.samples()
+    stack.wait_samples(back_at + 5)
+
+    assert stack.processes["controller"].alive() and stack.processes["plant"].alive()
+    assert_flows_safe(stack.flows(), initial=Q_0)
+    assert max(stack.levels()) <= H_MAX
+    # a command for every sample: the plant never went on without one
+    assert "no command within" not in stack.processes["plant"].output()
+    samples = stack.controller_samples()
+    dead = [s for s in samples if t_kill < s["wall"] < t_restart]
+    stale = [s for s in dead if s["level"] == ERROR]
+    assert len(stale) >= 6 and all(s["message"] == "safe input: estimate stale" for s in stale), \
+        [(s["level"], s["message"]) for s in dead]
+    assert len(dead) - len(stale) <= 3, "stale later than estimate_timeout (5 s = 3 samples)"
+    flows = [float(s["inlet_flow_m3s"]) for s in stale]
+    target = K_V * math.sqrt(1.2) - float(stale[-1]["disturbance_estimate_m3s"])
+    assert abs(flows[-1] - target) < 1e-9, (flows, target)
+    after = [s for s in samples if s["wall"] > t_restart][-10:]
+    assert all(s["level"] == OK and s["message"] == "optimal" for s in after)
+    print(f"estimator killed at sample {killed_at}, restarted at {restarted_at}, level within 1 cm "
+          f"from sample {back_at - 10}")
+
+
+def test_controller_killed_plant_goes_failsafe(stack_factory):
+    """SIGKILL of the controller while the tank fills at q_max with an inflow disturbance of
+    0.03 m^3/s (held, that flow would overflow the tank): the plant holds the last command
+    for command_timeout (6 s = 3 samples), then closes the inlet (failsafe_flow 0) and says
+    so on /diagnostics; the level never exceeds h_max."""
+    stack = stack_factory(levels=[1.9], plant={"disturbance": 0.03, "lockstep.step_timeout": 0.2})
+    wait_for(lambda: stack.levels()[-1] > 1.3, 120, "the level to pass 1.3 m")
+    stack.processes["controller"].kill9()
+    commands = stack.flows()
+    last = len(commands) - 1  # the sample of the last command
+    stack.wait_samples(last + 15)
+    applied = [m.data for m in stack.probe.messages("/tank/applied_inlet_flow")]
+    first_failsafe = next(k for k in range(last + 1, len(applied)) if applied[k] == 0.0)
+    assert first_failsafe - last in (3, 4), (last, first_failsafe, applied[last:])
+    assert all(q == 0.0 for q in applied[first_failsafe:]), applied[first_failsafe:]
+    assert all(abs(q - commands[-1]) < 1e-12 for q in applied[last + 1:first_failsafe]), applied[last:]
+    levels = stack.levels()
+    assert max(levels) <= H_MAX and levels[-1] < max(levels[last:])
+    plant = [s for s in stack.probe.statuses("/tank/plant") if s["failsafe_active"] == "True"]
+    assert plant and plant[-1]["level"] == WARN and plant[-1]["message"] == "fail-safe flow: no command", plant[-1:]
+    assert stack.processes["plant"].alive() and stack.processes["estimator"].alive()
+    assert_flows_safe(commands, initial=Q_0)
+
+
+def test_solver_failure_falls_back(stack_factory):
+    """nmpc.max_iterations = 1 at run time makes the NMPC fail every sample of the transient:
+    the controller applies the shifted previous plan, then the LMPC; with lmpc.max_iterations
+    = 1 too it holds the last input. A bounded, rate-limited input is published every sample,
+    each fallback is reported (WARN) on /diagnostics; restoring the limits recovers."""
+    stack = stack_factory(levels=[1.5])
+    stack.wait_samples(5)
+    probe = stack.probe
+    assert probe.set_parameters("/tank/controller", {"nmpc.max_iterations": 1})[0].successful
+    n = stack.samples()
+    stack.wait_samples(n + 15)
+    assert probe.set_parameters("/tank/controller", {"lmpc.max_iterations": 1})[0].successful
+    n = stack.samples()
+    stack.wait_samples(n + 8)
+    assert all(r.successful for r in probe.set_parameters(
+        "/tank/controller", {"nmpc.max_iterations": 100, "lmpc.max_iterations": 20000}))
+    n = stack.samples()
+    stack.wait_samples(n + 8)
+
+    samples = stack.controller_samples()
+    statuses = [s["status"] for s in samples]
+    for fallback in ("fallback: shifted previous plan", "fallback: lmpc", "fallback: hold previous input"):
+        assert fallback in statuses, statuses
+    for s in samples:
+        if s["status"].startswith("fallback"):
+            assert s["level"] == WARN and s["message"] == s["status"], s
+    assert int(samples[-1]["fallbacks"]) >= 20
+    assert statuses[-3:] == ["optimal"] * 3, statuses
+    # an input every sample, none unsafe
+    assert len(stack.flows()) >= stack.samples() - 1
+    assert_flows_safe(stack.flows(), initial=Q_0)
+    assert "no command within" not in stack.processes["plant"].output()
+
+
+# -- the run script ------------------------------------------------------------------------------
+
+class Run:
+    """``python -m tank_bringup_scripts.run`` in the test's domain with a bag, long enough not
+    to end by itself; its children (the nodes) found before any fault."""
+
+    def __init__(self, env, tmp_path: Path, duration: float = 4000.0) -> None:
+        self.bag = tmp_path / "bag"
+        self.domain = int(env["ROS_DOMAIN_ID"])
+        self.process = NodeProcess([sys.executable, "-m", "tank_bringup_scripts.run", "--duration", str(duration),
+                                    "--bag", str(self.bag), "--domain-id", str(self.domain), "--quiet"],
+                                   env, tmp_path / "run.log")
+        self.probe = Probe(env)
+        self.probe.subscribe("/tank/true_level", Float64)
+        self.probe.subscribe("/tank/inlet_flow", Float64)
+
+    def wait_samples(self, n: int, timeout: float = 120.0) -> None:
+        wait_for(lambda: self.probe.count("/tank/true_level") >= n or not self.process.alive(), timeout,
+                 f"{n} samples of the run")
+        assert self.process.alive(), self.process.output()[-3000:]
+
+    def children(self) -> dict[str, psutil.Process]:
+        out = {}
+        for child in psutil.Process(self.process.pid).children(recursive=True):
+            module = next((a for a in child.cmdline() if a.startswith("tank_")), "")
+            out[module.split(".")[-1]] = child
+        return out
+
+    def close(self) -> None:
+        try:
+            self.probe.close()
+        finally:
+            self.process.stop()
+
+
+@pytest.fixture
+def run_factory(ros_env, tmp_path):
+    runs = []
+
+    def make(**kw) -> Run:
+        runs.append(Run(ros_env, tmp_path, **kw))
+        return runs[-1]
+
+    yield make
+    for r in runs:
+        r.close()
+        for child in psutil.Process().children(recursive=True):  # nothing of the run may be left behind
+            if any("tank_" in a for a in child.cmdline()):
+                child.kill()
+
+
+def _exit_times(children: dict[str, psutil.Process], t0: float, timeout: float) -> dict[str, float]:
+    """Seconds after ``t0`` at which each child is gone (or a zombie); missing if not within ``timeout``."""
+    out: dict[str, float] = {}
+    while len(out) < len(children) and time.monotonic() - t0 < timeout:
+        for name, child in children.items():
+            if name in out:
+                continue
+            try:
+                gone = child.status() == psutil.STATUS_ZOMBIE
+            except psutil.NoSuchProcess:
+                gone = True
+            if gone:
+                out[name] = time.monotonic() - t0
+        time.sleep(0.01)
+    return out
+
+
+def _assert_no_orphans(children: dict[str, psutil.Process]) -> None:
+    for name, child in children.items():
+        try:
+            alive = child.status() != psutil.STATUS_ZOMBIE
+        except psutil.NoSuchProcess:
+            alive = False
+        assert not alive, f"{name} (pid {child.pid}) still running"
+
+
+def _bag_counts(bag: Path) -> dict[str, int]:
+    from tank_bringup_scripts.bag_io import message_counts
+
+    return {topic: n for topic, (_, n) in message_counts(bag).items()}
+
+
+def _bag_values(bag: Path, topic: str) -> list[float]:
+    from rosbags.rosbag2 import Reader
+    from tank_bringup_scripts.bag_io import TYPESTORE
+
+    with Reader(bag) as reader:
+        connections = [c for c in reader.connections if c.topic == topic]
+        return [TYPESTORE.deserialize_cdr(raw, c.msgtype).data for c, _, raw in reader.messages(connections=connections)]
+
+
+NODES = {"recorder", "reference_publisher", "estimator_node", "controller_node", "plant_node"}
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_run_script_signal_stops_everything_and_finalizes_the_bag(run_factory, signum):
+    run = run_factory()
+    run.wait_samples(40)
+    children = run.children()
+    assert set(children) == NODES, children
+    before = [m.data for m in run.probe.messages("/tank/true_level")]
+    flows_before = run.probe.count("/tank/inlet_flow")
+    t0 = time.monotonic()
+    run.process.signal(signum)
+    exits = _exit_times(children, t0, 10.0)
+    code = run.process.wait(10)
+    assert set(exits) == NODES and max(exits.values()) <= 5.0, exits
+    assert code == (130 if signum == signal.SIGINT else 143), run.process.output()[-2000:]
+    _assert_no_orphans(children)
+    assert (run.bag / "metadata.yaml").is_file()
+    counts = _bag_counts(run.bag)
+    assert counts["/tank/true_level"] >= len(before) and counts["/tank/inlet_flow"] >= flows_before, counts
+    assert _bag_values(run.bag, "/tank/true_level")[:len(before)] == before
+    print(f"{signal.Signals(signum).name}: children exited after {exits} s; bag {counts['/tank/true_level']} samples")
+
+
+def test_run_script_signal_with_a_hung_node(run_factory):
+    """A node that cannot react to SIGINT (stopped with SIGSTOP, as one stuck in a long C call)
+    is killed; every child is still gone within 5 s and the bag finalized."""
+    run = run_factory()
+    run.wait_samples(20)
+    children = run.children()
+    children["controller_node"].suspend()
+    before = run.probe.count("/tank/true_level")
+    t0 = time.monotonic()
+    run.process.signal(signal.SIGINT)
+    exits = _exit_times(children, t0, 15.0)
+    code = run.process.wait(15)
+    assert set(exits) == NODES and max(exits.values()) <= 5.0, exits
+    assert code == 130
+    _assert_no_orphans(children)
+    assert (run.bag / "metadata.yaml").is_file()
+    assert _bag_counts(run.bag)["/tank/true_level"] >= before
+
+
+def test_run_script_killed_leaves_no_orphans(run_factory):
+    """SIGKILL of the run script itself: its children get SIGINT from the kernel
+    (PR_SET_PDEATHSIG), exit within 5 s, and the recorder still finalizes the bag."""
+    run = run_factory()
+    run.wait_samples(20)
+    children = run.children()
+    t0 = time.monotonic()
+    run.process.kill9()
+    exits = _exit_times(children, t0, 10.0)
+    assert set(exits) == NODES and max(exits.values()) <= 5.0, exits
+    _assert_no_orphans(children)
+    assert (run.bag / "metadata.yaml").is_file()
+    assert _bag_counts(run.bag)["/tank/true_level"] >= 20
+
+
+@pytest.mark.parametrize("node", ["estimator_node", "controller_node"])
+def test_run_script_reports_a_dead_node(run_factory, node):
+    run = run_factory()
+    run.wait_samples(20)
+    children = run.children()
+    t0 = time.monotonic()
+    children[node].kill()
+    code = run.process.wait(15)
+    elapsed = time.monotonic() - t0
+    name = node.removesuffix("_node")
+    output = run.process.output()
+    assert code != 0 and f"node '{name}' died (exit code -9)" in output, output[-2000:]
+    assert elapsed < 8.0, f"the run script took {elapsed:.1f} s to notice and stop"
+    _assert_no_orphans(children)
+    assert (run.bag / "metadata.yaml").is_file()
+
+
+def test_recorder_killed_bag_recovered(run_factory, tmp_path):
+    """SIGKILL of the recorder: the run script reports it and stops; the MCAP file written up
+    to the last flush is recovered by the report, which says how many messages it recovered,
+    at least every message published up to 1 s (two flush periods) before the kill."""
+    run = run_factory()
+    run.wait_samples(60)
+    first = run.probe.received("/tank/true_level")[0].wall
+    wait_for(lambda: time.monotonic() - first > 2.5, 10, "2.5 s of samples")
+    children = run.children()
+    t_kill = time.monotonic()
+    children["recorder"].kill()
+    published = [r.msg.data for r in run.probe.received("/tank/true_level") if r.wall < t_kill - 1.0]
+    code = run.process.wait(15)
+    assert code != 0 and "node 'recorder' died (exit code -9)" in run.process.output()
+    _assert_no_orphans(children)
+    assert not (run.bag / "metadata.yaml").exists()
+    report = subprocess.run([sys.executable, "-m", "tank_bringup_scripts.report", str(run.bag)],
+                            capture_output=True, text=True, timeout=120)
+    assert report.returncode == 0, report.stderr[-2000:]
+    line = next((x for x in report.stdout.splitlines() if "recovered" in x), "")
+    assert "no metadata.yaml" in line, report.stdout
+    recovered = int(line.split("recovered ")[1].split()[0])
+    assert recovered > 0
+    bag = run.bag.with_name(run.bag.name + "_recovered")
+    values = _bag_values(bag, "/tank/true_level")
+    assert values[:len(published)] == published, (len(values), len(published))
+    assert sum(_bag_counts(bag).values()) == recovered
+    again = subprocess.run([sys.executable, "-m", "tank_bringup_scripts.report", str(run.bag)],
+                           capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0 and f"using the copy recovered before: {bag}" in again.stdout, again.stdout
+    print(f"recorder killed after {len(published)}+ samples: {recovered} messages recovered, "
+          f"{len(values)} true_level samples")

@@ -1,0 +1,260 @@
+"""Bad parameters: at run time (``set_parameters`` / ``set_parameters_atomically`` services of
+the running plant, estimator and controller) every wrong type, out-of-range value,
+inconsistent set and read-only parameter is rejected with a readable reason and leaves the
+node unchanged; at start-up a bad parameter file makes the node exit non-zero at once,
+naming the parameter on stderr.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.srv import DescribeParameters, ListParameters
+from std_msgs.msg import Float64
+from trajectory_msgs.msg import JointTrajectory
+
+from ros_harness import wait_for
+from test_reliability_support import LATCHED, FakeEstimator, Probe, assert_flows_safe, start_node, stop_all
+
+pytestmark = pytest.mark.ros
+
+NODES = {"plant": "/tank/plant", "estimator": "/tank/estimator", "controller": "/tank/controller"}
+# rcl_interfaces/msg/ParameterType: 1 bool, 2 integer, 3 double, 4 string, 8 double[], 9 string[]
+WRONG_VALUES = {1: ["yes", 1], 2: [1.5, "ten"], 3: ["1.0", True], 4: [1.0, False], 8: [["a"], 1.0], 9: [1.0, [1.0]]}
+
+#: (parameter, value, words the reason must contain), all rejected at run time.
+OUT_OF_RANGE = {
+    "controller": [
+        ("mpc.horizon", 0, "out of range"), ("mpc.horizon", -3, "out of range"), ("mpc.horizon", 1001, "out of range"),
+        ("mpc.weight_tracking", -1.0, "out of range"), ("mpc.weight_tracking", math.nan, "out of range"),
+        ("mpc.weight_input_rate", math.inf, "out of range"),
+        ("mpc.input_rate_min", 0.01, "input_rate_min <= 0"), ("mpc.input_rate_max", -0.01, "input_rate_min <= 0"),
+        ("mpc.input_rate_max", math.nan, "finite"), ("mpc.input_rate_min", -math.inf, "finite"),
+        ("mpc.level_max", 2.5, "tank.height"), ("mpc.level_min", -0.1, "out of range"),
+        ("mpc.level_min", 2.0, "level_min < mpc.level_max"),
+        ("nmpc.max_iterations", 0, "out of range"), ("nmpc.tolerance", 0.0, "out of range"),
+        ("lmpc.tolerance", 1.0, "out of range"), ("lmpc.max_iterations", -1, "out of range"),
+        ("estimate_timeout", 0.0, "out of range"), ("estimate_wait", 61.0, "out of range"),
+        ("mode", "pid", "one of"), ("mode", "", "one of"),
+    ],
+    "estimator": [
+        ("stale_after", 0.0, "out of range"), ("stale_after", -1.0, "out of range"),
+        ("input_wait", 11.0, "out of range"), ("input_wait", math.nan, "out of range"),
+        ("estimator.measurement_noise", 0.0, "out of range"),
+        ("estimator.process_noise_level", -1e-6, "out of range"),
+        ("estimator.process_noise_disturbance", math.inf, "out of range"),
+        ("measurement_margin", 1.5, "out of range"),
+    ],
+    "plant": [
+        ("command_timeout", 0.0, "out of range"), ("command_timeout", -6.0, "out of range"),
+        ("failsafe_flow", 0.5, "failsafe_flow must lie in"), ("failsafe_flow", -0.1, "out of range"),
+        ("failsafe_flow", math.nan, "out of range"), ("disturbance", 5.0, "out of range"),
+        ("disturbance_start", -1.0, "out of range"), ("lockstep.step_timeout", 0.0, "out of range"),
+    ],
+}
+
+#: Sets that are each valid alone but not together (set atomically).
+INCONSISTENT = {
+    "controller": [
+        {"mpc.level_min": 1.5, "mpc.level_max": 1.0},
+        {"mpc.weight_tracking": 0.0, "mpc.weight_input_rate": 0.0},
+        {"mpc.input_rate_min": 0.0, "mpc.input_rate_max": 0.0},
+        {"mpc.level_max": 1.0, "mpc.level_min": 1.0},
+    ],
+}
+
+#: Read-only parameters (the tank model and the sampling are built from them at start-up),
+#: including the inconsistent ones: q_min > q_max, sample_time <= 0, h_L outside (0, h_max).
+READ_ONLY = {
+    "controller": [("sample_time", 0.0), ("sample_time", -2.0), ("sample_time", 1.0), ("tank.inlet_flow_min", 0.2),
+                   ("tank.inlet_flow_max", 0.05), ("tank.linearisation_level", 2.5),
+                   ("tank.linearisation_level", 0.0), ("tank.height", 1.0), ("nmpc.solver", "ipopt")],
+    "estimator": [("sample_time", 0.0), ("tank.inlet_flow_min", 0.2), ("tank.linearisation_level", -1.0),
+                  ("estimator.initial_covariance_level", 1.0)],
+    "plant": [("sample_time", -1.0), ("tank.inlet_flow_min", 0.2), ("clock_mode", "lockstep"),
+              ("initial_level", 1.0), ("noise_std", 0.1), ("stop_time", 10.0)],
+}
+
+
+class NodeRig:
+    def __init__(self, name, env, logdir) -> None:
+        self.name, self.fqn = name, NODES[name]
+        params = {"sample_time": 0.2}
+        if name == "controller":
+            params.update(estimate_wait=0.08, estimate_timeout=0.8)
+        self.process = start_node(name, env, logdir, params)
+        self.probe = Probe(env)
+        self.probe.call(ListParameters, f"{self.fqn}/list_parameters", ListParameters.Request(), timeout=60)
+
+    def all_parameters(self) -> dict:
+        names = list(self.probe.call(ListParameters, f"{self.fqn}/list_parameters", ListParameters.Request()).result.names)
+        return self.probe.get_parameters(self.fqn, names)
+
+    def types(self) -> dict[str, int]:
+        names = list(self.probe.call(ListParameters, f"{self.fqn}/list_parameters", ListParameters.Request()).result.names)
+        reply = self.probe.call(DescribeParameters, f"{self.fqn}/describe_parameters", DescribeParameters.Request(names=names))
+        return {d.name: d.type for d in reply.descriptors}
+
+    def expect_rejected(self, values: dict, words: str = "", atomically: bool = False) -> None:
+        results = self.probe.set_parameters(self.fqn, values, atomically=atomically)
+        for r in results:
+            assert not r.successful, f"{self.name}: {values} was accepted"
+            assert r.reason.strip(), f"{self.name}: {values} rejected without a reason"
+            assert words.lower() in r.reason.lower(), f"{self.name}: {values}: reason {r.reason!r} lacks {words!r}"
+
+    def close(self) -> None:
+        try:
+            self.probe.close()
+        finally:
+            stop_all([self.process])
+
+
+@pytest.fixture
+def node_rig(request, ros_env, tmp_path):
+    rigs = []
+
+    def make(name):
+        rigs.append(NodeRig(name, ros_env, tmp_path))
+        return rigs[-1]
+
+    yield make
+    for r in rigs:
+        r.close()
+
+
+def _check_unchanged_and_alive(rig: NodeRig, before: dict) -> None:
+    after = rig.all_parameters()
+    assert _same(after, before), {k: (before.get(k), after.get(k)) for k in after if not _same({k: after[k]}, {k: before.get(k)})}
+    assert rig.process.alive(), rig.process.output()[-2000:]
+    # and the service still works: a valid value is accepted
+    valid = {"controller": ("mpc.weight_tracking", 2.0), "estimator": ("stale_after", 7.0),
+             "plant": ("command_timeout", 7.0)}[rig.name]
+    results = rig.probe.set_parameters(rig.fqn, {valid[0]: valid[1]})
+    assert results[0].successful, results[0].reason
+
+
+def _same(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(a[k] == b[k] or (isinstance(a[k], float) and math.isnan(a[k]) and math.isnan(b[k]))
+                                        for k in a)
+
+
+@pytest.mark.parametrize("name", list(NODES))
+def test_every_parameter_with_a_wrong_type_rejected(node_rig, name):
+    rig = node_rig(name)
+    before = rig.all_parameters()
+    types = rig.types()
+    assert len(types) >= 8
+    for parameter, kind in types.items():
+        for wrong in WRONG_VALUES[kind]:
+            results = rig.probe.set_parameters(rig.fqn, {parameter: wrong})
+            assert not results[0].successful, f"{parameter} accepted {wrong!r}"
+            assert results[0].reason.strip(), f"{parameter}: no reason"
+        # undeclaring (a value of type NOT_SET) is refused too
+        results = rig.probe.set_parameters(rig.fqn, {parameter: None})
+        assert not results[0].successful, f"{parameter} could be undeclared"
+    _check_unchanged_and_alive(rig, before)
+
+
+@pytest.mark.parametrize("name", list(NODES))
+def test_out_of_range_and_inconsistent_parameters_rejected(node_rig, name):
+    rig = node_rig(name)
+    before = rig.all_parameters()
+    for parameter, value, words in OUT_OF_RANGE[name]:
+        rig.expect_rejected({parameter: value}, words)
+        rig.expect_rejected({parameter: value}, words, atomically=True)
+    for values in INCONSISTENT.get(name, []):
+        rig.expect_rejected(values, atomically=True)
+    _check_unchanged_and_alive(rig, before)
+
+
+@pytest.mark.parametrize("name", list(NODES))
+def test_read_only_parameters_rejected(node_rig, name):
+    rig = node_rig(name)
+    before = rig.all_parameters()
+    for parameter, value in READ_ONLY[name]:
+        rig.expect_rejected({parameter: value}, "read-only")
+    _check_unchanged_and_alive(rig, before)
+
+
+def test_running_controller_unchanged_by_rejected_parameters(ros_env, tmp_path):
+    """The controller keeps solving with its horizon (N + 1 predicted levels) and its bounds
+    while a stream of bad parameter sets is rejected."""
+    controller = start_node("controller", ros_env, tmp_path, {"sample_time": 0.2, "estimate_wait": 0.08,
+                                                               "estimate_timeout": 0.8})
+    probe = Probe(ros_env)
+    try:
+        probe.subscribe("/diagnostics", DiagnosticArray)
+        probe.subscribe("/tank/predicted_level", JointTrajectory)
+        estimator = FakeEstimator(probe, 0.2)
+        setpoint = probe.publisher("/tank/setpoint", Float64, LATCHED)
+        wait_for(lambda: estimator.connected() and setpoint.get_subscription_count() > 0, 60, "the controller")
+        setpoint.publish(Float64(data=1.0))
+        estimator.start()
+        wait_for(lambda: probe.count("/tank/predicted_level") >= 3, 20, "the controller's predictions")
+        since = time.monotonic()
+        for values in ({"mpc.horizon": 0}, {"mpc.horizon": 2.5}, {"mpc.level_max": 3.0}, {"sample_time": 0.0},
+                       {"tank.inlet_flow_min": 0.5}, {"mpc.input_rate_max": -1.0}, {"mode": "pid"}):
+            assert not probe.set_parameters("/tank/controller", values)[0].successful, values
+        wait_for(lambda: len(probe.messages("/tank/predicted_level", since)) >= 5, 20, "predictions after")
+        assert {len(m.points) for m in probe.messages("/tank/predicted_level", since)} == {11}
+        samples = [s for s in probe.statuses("/tank/controller") if "t_s" in s and s["reference_source"] != "none"]
+        assert samples and all(s["status"] == "optimal" and s["mode"] == "nmpc" for s in samples)
+        estimator.stop()
+        assert_flows_safe(estimator.commands, initial=0.075 * math.sqrt(0.4))
+        assert controller.alive()
+    finally:
+        probe.close()
+        stop_all([controller])
+
+
+# -- start-up ------------------------------------------------------------------------------------
+
+#: (node, parameter file body under ros__parameters, text stderr must name)
+BAD_FILES = [
+    ("controller", {"mpc": {"horizon": 0}}, "mpc.horizon"),
+    ("controller", {"mpc": {"horizon": "ten"}}, "mpc.horizon"),
+    ("controller", {"mpc": {"level_max": 2.5}}, "mpc.level_max"),
+    ("controller", {"mode": "pid"}, "mode"),
+    ("controller", {"tank": {"inlet_flow_min": 0.2}}, "tank.inlet_flow_min"),
+    ("controller", {"sample_time": 0.0}, "sample_time"),
+    ("estimator", {"sample_time": -2.0}, "sample_time"),
+    ("estimator", {"tank": {"linearisation_level": 2.5}}, "tank.linearisation_level"),
+    ("estimator", {"stale_after": 0.0}, "stale_after"),
+    ("estimator", {"estimator": {"measurement_noise": "big"}}, "estimator.measurement_noise"),
+    ("plant", {"failsafe_flow": 0.5}, "failsafe_flow"),
+    ("plant", {"command_timeout": -1.0}, "command_timeout"),
+    ("plant", {"clock_mode": "fast"}, "clock_mode"),
+    ("plant", {"initial_level": 3.0}, "initial_level"),
+]
+
+
+@pytest.mark.parametrize("node, body, named", BAD_FILES, ids=[f"{n}-{w}-{i}" for i, (n, _, w) in enumerate(BAD_FILES)])
+def test_bad_parameter_file_fails_fast_naming_the_parameter(ros_env, tmp_path, node, body, named):
+    import yaml
+
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": body}}))
+    process = start_node(node, ros_env, tmp_path, extra=["--params-file", str(path)])
+    try:
+        code = process.wait(30)
+    finally:
+        process.stop()
+    err = process.output()
+    assert code != 0, f"{node} started with {body}:\n{err[-1500:]}"
+    assert named in err, f"stderr does not name {named!r}:\n{err[-1500:]}"
+    assert "Traceback" not in err, f"a traceback instead of a readable error:\n{err[-3000:]}"
+
+
+def test_malformed_parameter_file_fails_fast(ros_env, tmp_path):
+    path = tmp_path / "broken.yaml"
+    path.write_text("/**:\n  ros__parameters:\n    mpc: {horizon: [1, 2\n")
+    process = start_node("controller", ros_env, tmp_path, extra=["--params-file", str(path)])
+    try:
+        code = process.wait(30)
+    finally:
+        process.stop()
+    err = process.output()
+    assert code != 0, err[-1500:]
+    assert "broken.yaml" in err or "parse" in err.lower(), err[-1500:]
