@@ -29,6 +29,7 @@ def readable_bag(bag: Path) -> Path:
         raise ValueError(f"{bag}: neither metadata.yaml nor an .mcap file: not a bag")
     target = bag.with_name(bag.name + "_recovered")
     if target.exists():
+        print(f"{bag}: no metadata.yaml (recorder killed?); using the copy recovered before: {target}", flush=True)
         return target
     result = recover(mcaps[0], target)
     print(f"{bag}: no metadata.yaml (recorder killed?); recovered {result.messages} messages from "

@@ -124,8 +124,8 @@ class Stack:
 def stack_environment(domain_id: int | None, localhost_only: bool) -> dict[str, str]:
     env = dict(os.environ)
     env["ROS_DOMAIN_ID"] = str(domain_id if domain_id is not None else env.get("ROS_DOMAIN_ID", DEFAULT_DOMAIN_ID))
-    if localhost_only:
-        env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    # explicit both ways: an exported LOCALHOST must not silently defeat --network-discovery
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST" if localhost_only else "SUBNET"
     env.setdefault("PYTHONUNBUFFERED", "1")
     return env
 
