@@ -4,6 +4,7 @@
 #   make run     run the paper scenario (writes results/); extra args: make run ARGS="..."
 #   make colcon  colcon build of the 4 ament_python packages into build/ and install/
 #   make bench   run the benchmark (bench/)
+#   make soak    24 h of plant time in lockstep (~10 min): memory, constraints, solver (SOAK_HOURS=24)
 #   make clean   remove build/ install/ log/ results/
 
 VENV ?= .venv
@@ -16,7 +17,7 @@ PACKAGES = tank_plant tank_estimator tank_mpc tank_bringup_scripts
 SETUP_PYS = $(addsuffix /setup.py,$(PACKAGES))
 STAMP = $(VENV)/.installed
 
-.PHONY: setup run test colcon bench clean
+.PHONY: setup run test colcon bench soak clean
 
 $(STAMP): requirements.txt constraints.txt $(SETUP_PYS)
 	@if [ ! -x "$(PY)" ]; then \
@@ -42,7 +43,12 @@ colcon: setup
 	$(VENV)/bin/colcon build --base-paths $(PACKAGES) --build-base build --install-base install
 
 bench: setup
+	$(PIP) install -r requirements-bench.txt -c constraints.txt
 	$(PY) -m bench.run $(ARGS)
+
+SOAK_HOURS ?= 24
+soak: setup
+	TANK_SOAK_HOURS=$(SOAK_HOURS) $(PY) -m pytest -q -s tests/test_reliability_soak.py $(PYTEST_ARGS)
 
 clean:
 	rm -rf build/ install/ log/ results/
