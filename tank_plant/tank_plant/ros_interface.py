@@ -18,6 +18,7 @@ from typing import Any
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -205,6 +206,20 @@ def diagnostic_array(node: Node, status: DiagnosticStatus) -> DiagnosticArray:
     return msg
 
 
+#: On a signal, how long all publishers together wait for their acknowledgements [s].
+ACK_WAIT = 0.5
+
+
+def _wait_for_acks(nodes: list[Node]) -> None:
+    deadline = time.monotonic() + ACK_WAIT
+    for node in nodes:
+        for publisher in node.publishers:
+            left = deadline - time.monotonic()
+            if left <= 0.0:
+                return
+            publisher.wait_for_all_acked(Duration(seconds=left))
+
+
 def _drain(executor: SingleThreadedExecutor, handled: Callable[[], int]) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     start = idle_since = time.monotonic()
@@ -241,18 +256,21 @@ def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = 
               drain: Callable[[Node], int] | None = None) -> int:
     """Create the nodes, compose them in one executor, spin until Ctrl-C, SIGTERM or shutdown.
 
-    Spins with a short timeout so that a signal always ends the loop. With ``drain``
-    (the recorder: a count of the messages it has handled) a signal does not shut
-    ROS down at once: the messages already delivered are handled first, until the
-    count stops growing. A node that cannot start (e.g. a bad parameter file) logs
-    why and the function returns 2."""
+    Spins with a short timeout so that a signal always ends the loop. A signal does
+    not shut ROS down at once: every publisher first gets up to ``ACK_WAIT`` seconds
+    for its subscribers to acknowledge what it sent (so a recorder gets the last
+    samples), and with ``drain`` (the recorder: a count of the messages it has
+    handled) the messages already delivered are handled, until the count stops
+    growing. A node that cannot start (a bad parameter file, a missing security
+    enclave) prints why and the function returns 2."""
     factories = list(factories)
-    if drain is not None:
+    try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-        signal.signal(signal.SIGINT, _interrupt)
-        signal.signal(signal.SIGTERM, _interrupt)
-    else:
-        rclpy.init(args=args)
+    except Exception as exc:  # noqa: BLE001 - e.g. an unreadable --params-file
+        print(f"[FATAL] cannot start: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
+        return 2
+    signal.signal(signal.SIGINT, _interrupt)
+    signal.signal(signal.SIGTERM, _interrupt)
     nodes: list[Node] = []
     code = 0
     try:
@@ -264,8 +282,12 @@ def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = 
         while rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
-        if drain is not None and nodes and rclpy.ok():
-            _drain(executor, lambda: drain(nodes[0]))
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        if nodes and rclpy.ok():
+            _wait_for_acks(nodes)
+            if drain is not None:
+                _drain(executor, lambda: drain(nodes[0]))
     except Exception as exc:  # noqa: BLE001 - report why a node could not start, then fail
         if len(nodes) < len(factories):
             print(f"[FATAL] cannot start: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
