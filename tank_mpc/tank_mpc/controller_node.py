@@ -109,7 +109,7 @@ class ControllerNode(Node):
 
         self.estimate: Estimate | None = None
         self.fresh_estimate = False  # an estimate arrived since the last sample was solved
-        self.due_since: float | None = None  # wall time the current sample became due
+        self.due_since: float | None = None  # wall time the estimate of the due sample is expected
         self.sample_timer = None
         self.clock_seen_ns: int | None = None  # time of the first /clock message (sim time)
         self.reference: ReferenceProfile | None = None
@@ -229,7 +229,10 @@ class ControllerNode(Node):
         if self.fresh_estimate:
             self._run_sample()
         elif self.due_since is None:
-            self.due_since = time.monotonic()
+            # On wall time the estimate is expected SAMPLE_LEAD*T_s after the tick, and the
+            # wait counts from then; on sim time the clock does not move while it is awaited.
+            lead = 0.0 if self.get_clock().ros_time_is_active else SAMPLE_LEAD * self.params.T_s
+            self.due_since = time.monotonic() + lead
 
     def _start_sampling(self) -> None:
         """The first estimate starts the sample timer (so it runs in phase with the
