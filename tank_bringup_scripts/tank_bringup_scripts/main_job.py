@@ -19,6 +19,19 @@ from tank_bringup_scripts.cli import add_configuration_arguments, load_configura
 from tank_bringup_scripts.closed_loop import MODES, ClosedLoopResult, run_closed_loop
 
 
+def without_option(argv: list[str], option: str) -> list[str]:
+    """``argv`` without ``option VALUE`` / ``option=VALUE`` (the rest goes on to ``run``)."""
+    out, skip = [], False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg == option:
+            skip = True
+        elif not arg.startswith(option + "="):
+            out.append(arg)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="main_job", description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("results"))
@@ -32,8 +45,7 @@ def main(argv: list[str] | None = None) -> int:
         if bag.exists():
             shutil.rmtree(bag)
     out.mkdir(parents=True, exist_ok=True)
-    passthrough = [a for a in (argv if argv is not None else sys.argv[1:])
-                   if a not in ("--out", str(args.out))]
+    passthrough = without_option(argv if argv is not None else sys.argv[1:], "--out")
     for mode in MODES:
         print(f"== {mode.upper()}: paper scenario through the ROS 2 graph (lockstep)", flush=True)
         code = run.main(["--mode", mode, "--clock", "lockstep", "--bag", str(out / f"bag_{mode}"),
