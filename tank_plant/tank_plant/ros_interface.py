@@ -116,15 +116,14 @@ class ParameterSpec:
         d = ParameterDescriptor(description=self.description, read_only=self.read_only)
         if self.choices:
             d.additional_constraints = "one of: " + ", ".join(self.choices)
-        if self.minimum is not None or self.maximum is not None:
-            lo = -sys.float_info.max if self.minimum is None else self.minimum
-            hi = sys.float_info.max if self.maximum is None else self.maximum
-            if isinstance(value, bool):
-                pass
-            elif isinstance(value, int):
-                d.integer_range = [IntegerRange(from_value=int(max(lo, -2**62)), to_value=int(min(hi, 2**62)), step=1)]
-            elif isinstance(value, float):
-                d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+        if self.minimum is None and self.maximum is None or isinstance(value, bool):
+            return d
+        lo = -sys.float_info.max if self.minimum is None else self.minimum
+        hi = sys.float_info.max if self.maximum is None else self.maximum
+        if isinstance(value, int):
+            d.integer_range = [IntegerRange(from_value=int(max(lo, -2**62)), to_value=int(min(hi, 2**62)), step=1)]
+        elif isinstance(value, float):
+            d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
         return d
 
 
