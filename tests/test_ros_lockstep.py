@@ -51,6 +51,8 @@ def run_lockstep(mode: str, workdir: Path, echo: bool) -> dict:
     argv = [sys.executable, "-m", "tank_bringup_scripts.run", "--mode", mode, "--scenario", "paper",
             "--clock", "lockstep", "--duration", "400", "--bag", str(bag), "--csv", str(csv),
             "--domain-id", env["ROS_DOMAIN_ID"], "--namespace", NS, "--quiet"]
+    if echo:  # the plant starts only once the echo is connected too, so the echo sees every sample
+        argv += ["--wait-for-subscriber", "topic_echo"]
     run = NodeProcess(argv, env, workdir / "run.log")
     start = time.monotonic()
     try:

@@ -44,7 +44,7 @@ def test_topics_types_units_and_sample_clock(ros_env, tmp_path, stop_at_teardown
     # the accelerated plant does not wait for the others to discover it: hold the initial
     # (steady-state) flow until the first command instead of closing the valve after 6 s
     stack = start_stack(ros_env, tmp_path, rate=RATE, clock_step=CLOCK_STEP, before_plant=connected,
-                        plant={"command_timeout": 1000.0})
+                        plant={"command_timeout": 1000.0, "lockstep.wait_for_subscribers": ["topic_echo"]})
     stop_at_teardown.extend(stack)
     try:
 

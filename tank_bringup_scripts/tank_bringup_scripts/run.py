@@ -141,7 +141,8 @@ def run_parameters(args: argparse.Namespace, config, bag: Path | None) -> dict:
             "initial_level": sc.initial_level, "disturbance": sc.disturbance,
             "disturbance_start": sc.disturbance_start, "noise_std": sc.noise_std, "seed": sc.seed,
             "stop_time": float(sc.duration), "lockstep.autostart": False,
-            "lockstep.wait_for_subscribers": ["recorder"] if bag is not None else [""],
+            "lockstep.wait_for_subscribers": (["recorder"] if bag is not None else []) + args.wait_for_subscriber
+            or [""],
         },
         "/**/controller": {"mode": args.mode, "mpc.horizon": s.N, "mpc.weight_tracking": s.Q_x,
                            "mpc.weight_input_rate": s.Q_u},
@@ -167,6 +168,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--domain-id", type=int, help=f"ROS_DOMAIN_ID (default: the environment's, else {DEFAULT_DOMAIN_ID})")
     parser.add_argument("--network-discovery", action="store_true",
                         help="discover peers on the network too (default: localhost only)")
+    parser.add_argument("--wait-for-subscriber", action="append", default=[], metavar="NODE",
+                        help="lockstep, accelerated: start the plant only once the node named NODE (e.g. your own "
+                             "recorder or monitor) subscribes to every plant topic; may be repeated")
     parser.add_argument("--timeout", type=float, default=120.0, help="wall seconds allowed for start-up")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     add_configuration_arguments(parser)
