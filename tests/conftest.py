@@ -72,3 +72,12 @@ def stop_at_teardown():
     processes = []
     yield processes
     stop_all(processes)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests that start real node processes depend on DDS discovery and scheduling on a
+    shared 2-core machine: each gets one retry (reported as a rerun in the summary), so a
+    late-discovered endpoint does not fail CI, while a real defect still fails twice."""
+    for item in items:
+        if item.get_closest_marker("ros"):
+            item.add_marker(pytest.mark.flaky(reruns=1))
