@@ -268,8 +268,13 @@ def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = 
     except Exception as exc:  # noqa: BLE001 - e.g. an unreadable --params-file
         print(f"[FATAL] cannot start: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
         return 2
-    signal.signal(signal.SIGINT, _interrupt)
-    signal.signal(signal.SIGTERM, _interrupt)
+    deferred: list[int] = []  # a signal while the nodes are built ends the run once they are
+
+    def defer(signum: int, frame: Any) -> None:
+        deferred.append(signum)
+
+    signal.signal(signal.SIGINT, defer)
+    signal.signal(signal.SIGTERM, defer)
     nodes: list[Node] = []
     code = 0
     try:
@@ -278,6 +283,10 @@ def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = 
         executor = SingleThreadedExecutor()
         for node in nodes:
             executor.add_node(node)
+        signal.signal(signal.SIGINT, _interrupt)
+        signal.signal(signal.SIGTERM, _interrupt)
+        if deferred:
+            raise KeyboardInterrupt
         while rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
