@@ -97,7 +97,7 @@ def run_closed_loop(
     for k in range(n):
         t = k * params.T_s
         y = plant.measure()
-        estimator.correct(y)
+        estimator.correct(y, applied_flow=u_prev)
         solution = controller.solve(estimator.level, u_prev, estimator.disturbance,
                                     scenario.reference.preview(t, settings.N, params.T_s))
         rows["t"][k], rows["r"][k], rows["h"][k] = t, scenario.reference.value(t), plant.h

@@ -3,18 +3,31 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
-from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
-from tank_plant.ros_interface import DATA_QOS, EVENT_QOS, Topics, resolve
+from tank_plant.ros_interface import EVENT_QOS, Topics, resolve
 
 PROGRESS_PERIOD = 1.0
+
+
+@dataclass(frozen=True)
+class ProgressLine:
+    """One sample: sim time t_k [s], true level [m], inlet flow chosen for it [m^3/s]."""
+
+    t: float
+    level: float
+    flow: float
+
+    def format(self, duration: float) -> str:
+        return (f"  t = {self.t:7.1f} / {duration:.0f} s   level = {self.level:.4f} m   "
+                f"inlet flow = {self.flow:.5f} m^3/s")
 
 
 class StopRequested(Exception):
@@ -33,12 +46,10 @@ class Monitor:
         self.controller_has_reference = False
         self.controller_connected = False
         self.estimator_connected = False
-        self.t = 0.0
-        self.level = float("nan")
-        self.flow = float("nan")
+        self.plant = resolve(namespace, "plant")
+        self.plant_sample: tuple[float, float] | None = None  # (sim time [s], true level [m]) of the latest sample
+        self.samples: list[ProgressLine] = []  # one per sample the controller has solved
         self.node.create_subscription(DiagnosticArray, Topics.DIAGNOSTICS, self._on_diagnostics, EVENT_QOS)
-        self.node.create_subscription(Float64, Topics.TRUE_LEVEL, self._on_level, DATA_QOS)
-        self.node.create_subscription(Float64, Topics.INLET_FLOW, self._on_flow, DATA_QOS)
         self.start_client = self.node.create_client(Trigger, resolve(namespace, "plant/start"))
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
@@ -49,21 +60,19 @@ class Monitor:
                     self.controller_has_reference = True
                 if values.get("estimate_connected") == "True" or "t_s" in values:
                     self.controller_connected = True
-                if "t_s" in values:
-                    self.t = float(values["t_s"])
+                if "t_s" in values and self.plant_sample is not None:
+                    t, level = self.plant_sample
+                    if not self.samples or self.samples[-1].t != t:
+                        self.samples.append(ProgressLine(t, level, float(values["inlet_flow_m3s"])))
             elif status.name == self.estimator and values.get("inputs_connected") == "True":
                 self.estimator_connected = True
+            elif status.name == self.plant and "sim_time_s" in values:
+                self.plant_sample = (float(values["sim_time_s"]), float(values["level_m"]))
 
     @property
     def stack_ready(self) -> bool:
         """The controller has its reference and its estimate stream; the estimator its inputs."""
         return self.controller_has_reference and self.controller_connected and self.estimator_connected
-
-    def _on_level(self, msg: Float64) -> None:
-        self.level = msg.data
-
-    def _on_flow(self, msg: Float64) -> None:
-        self.flow = msg.data
 
     def spin(self, seconds: float = 0.05) -> None:
         self.executor.spin_once(timeout_sec=seconds)
@@ -86,16 +95,28 @@ class Monitor:
                 raise TimeoutError(f"the plant did not start: {future.result().message}")
             self.spin(0.05)
 
-    def progress(self, done: Callable[[], bool], check: Callable[[], None], duration: float) -> None:
-        last = 0.0
+    def progress(self, done: Callable[[], bool], check: Callable[[], None], duration: float,
+                 every_sample: bool) -> None:
+        """Print the run's progress until ``done()``: sim time, true level and the flow the
+        controller chose for that sample; one line per sample with ``every_sample`` (real
+        time), else the latest sample at most once per PROGRESS_PERIOD wall seconds. A
+        sample is printed once, and nothing before the first one."""
+        printed, last = 0, 0.0
         while not done():
             check()
             self.spin()
             now = time.monotonic()
-            if not self.quiet and now - last >= PROGRESS_PERIOD:
-                last = now
-                print(f"  t = {self.t:7.1f} / {duration:.0f} s   level = {self.level:.4f} m   "
-                      f"inlet flow = {self.flow:.5f} m^3/s", flush=True)
+            if self.quiet or len(self.samples) == printed:
+                continue
+            if every_sample:
+                lines = self.samples[printed:]
+            elif now - last >= PROGRESS_PERIOD:
+                lines, last = self.samples[-1:], now
+            else:
+                continue
+            printed = len(self.samples)
+            for line in lines:
+                print(line.format(duration), flush=True)
 
     def close(self) -> None:
         self.node.destroy_node()

@@ -234,7 +234,8 @@ def main(argv: list[str] | None = None) -> int:
                            check, deadline, "the stack to connect")
         if args.clock != "realtime":
             monitor.start_plant(check, deadline)
-        monitor.progress(lambda: plant.process.poll() is not None, check, config.scenario.duration)
+        monitor.progress(lambda: plant.process.poll() is not None, check, config.scenario.duration,
+                         every_sample=args.clock == "realtime")
         if plant.process.returncode != 0:
             raise RuntimeError(f"node 'plant' died (exit code {plant.process.returncode}):\n{plant.tail()}")
         print(f"run finished: {config.scenario.duration:.0f} s of plant time in {time.monotonic() - t_wall:.1f} s wall "

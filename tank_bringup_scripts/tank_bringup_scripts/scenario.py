@@ -8,7 +8,8 @@ from collections.abc import Mapping
 from typing import Any
 
 from tank_mpc.reference import ReferenceProfile
-from tank_plant.model import TankParameters, steady_state_flow
+from tank_plant.model import TankParameters
+from tank_plant.process import resting_flow
 from tank_plant.params import load_config, require
 
 
@@ -43,7 +44,11 @@ class Scenario:
         return int(round(self.duration / params.T_s))
 
     def flow0(self, params: TankParameters) -> float:
-        return float(steady_state_flow(self.initial_level, params)) if self.initial_flow is None else self.initial_flow
+        """The valve's flow before the first sample: ``initial_flow``, else the one that
+        holds the initial level at rest with the disturbance at t = 0."""
+        if self.initial_flow is not None:
+            return self.initial_flow
+        return resting_flow(self.initial_level, self.disturbance_at(0.0), params)
 
     def with_overrides(self, **changes: Any) -> "Scenario":
         return replace(self, **{k: v for k, v in changes.items() if v is not None})

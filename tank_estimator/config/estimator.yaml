@@ -8,7 +8,8 @@
       measurement_noise: 1.0e-4            # R [m^2]
       initial_covariance_level: 1.0e-4     # P_0[0,0] [m^2]
       initial_covariance_disturbance: 1.0e-4  # P_0[1,1] [(m^3/s)^2]
-      initial_disturbance: 0.0             # d_0 [m^3/s]; the initial level is tank.linearisation_level
+      initial_disturbance: 0.0             # d_0 [m^3/s] if the flow before the first measurement is unknown;
+                                           # else the one that makes that measurement a steady state
     measurement_margin: 0.0                # measurements outside [-margin, h_max + margin] [m] are rejected
     stale_after: 6.0                       # no good measurement for this long [s] -> estimate stale
     input_wait: 0.5                        # wall seconds a measurement waits for its sample's applied flow

@@ -176,7 +176,7 @@ class EstimatorNode(Node):
         for f in self.filters.values():
             if self.initialised and flow is not None:
                 f.propagate(flow)
-            f.correct(y)
+            f.correct(y, applied_flow=flow)
         self.initialised = True
         self.last_flow = flow
         self.measurements += 1

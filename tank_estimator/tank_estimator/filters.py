@@ -13,7 +13,10 @@ over time (random walk), added to the input; measured output ``y = h + v``::
   ``dx+ = a_d dx + b_d (du + d)``, from :func:`tank_plant.model.linearise`.
 
 Use at each sample t: :meth:`correct` with y(t); read :attr:`level`,
-:attr:`disturbance`; :meth:`propagate` with the applied u(t).
+:attr:`disturbance`; :meth:`propagate` with the applied u(t). The first
+measurement starts the filter (:meth:`start`): level y(0), and the disturbance
+that makes y(0) a steady state of the design model under the flow applied before
+it (0 for the EKF on a tank at rest, so a start at any steady state is bumpless).
 """
 from __future__ import annotations
 
@@ -26,7 +29,7 @@ from typing import Any, Mapping
 import casadi as ca
 import numpy as np
 
-from tank_plant.model import LinearModel, TankParameters, euler_step, linearise
+from tank_plant.model import DESIGN_LEVEL_FLOOR, LinearModel, TankParameters, euler_step, linearise, outflow
 from tank_plant.params import load_config, require
 
 TUNING_NAMES = {
@@ -99,12 +102,33 @@ class OffsetFreeFilter(ABC):
         self.reset()
 
     def reset(self, level: float | None = None, disturbance: float | None = None) -> None:
-        """Back to the initial state (level h_L unless given) and covariance P_0."""
-        level = self.params.h_L if level is None else level
-        disturbance = self.tuning.d0 if disturbance is None else disturbance
-        self.z = np.array([self._to_state(level), disturbance], dtype=float)
+        """Forget everything: the next :meth:`correct` starts the filter from its
+        measurement. With ``level`` the filter starts at once at (level, disturbance or
+        d_0), covariance P_0."""
+        self.started = False
+        self.innovation = 0.0
+        self.P = self.tuning.P_0.copy()
+        self.z = np.array([self._to_state(self.params.h_L), self.tuning.d0], dtype=float)
+        if level is not None:
+            self.start(level, disturbance=disturbance)
+
+    def start(self, y: float, applied_flow: float | None = None, disturbance: float | None = None) -> None:
+        """Initial state from the first measurement ``y`` [m] (SPEC section 4), P = P_0.
+
+        The disturbance starts at ``disturbance`` if given; else, when the flow applied
+        before the measurement ``applied_flow`` [m^3/s] is known, at the one that makes
+        (y, applied_flow) a steady state of the design model,
+        d_0 = q_ss(y) - applied_flow (:meth:`steady_state_inflow`), so that a start at a
+        steady state is bumpless for either design model; else at the tuning's d_0."""
+        if not math.isfinite(y):
+            raise ValueError(f"measured level must be finite, got {y}")
+        level = min(max(float(y), 0.0), self.params.h_max)
+        if disturbance is None:
+            disturbance = self.tuning.d0 if applied_flow is None else self.steady_state_inflow(level) - applied_flow
+        self.z = np.array([self._to_state(level), float(disturbance)], dtype=float)
         self.P = self.tuning.P_0.copy()
         self.innovation = 0.0
+        self.started = True
 
     # -- what the controller uses ---------------------------------------------------
     @property
@@ -118,10 +142,15 @@ class OffsetFreeFilter(ABC):
         return float(self.z[1])
 
     # -- the two steps ---------------------------------------------------------------
-    def correct(self, y: float) -> None:
-        """Measurement update with the measured level ``y`` [m] (Joseph form)."""
+    def correct(self, y: float, applied_flow: float | None = None) -> None:
+        """Measurement update with the measured level ``y`` [m] (Joseph form). The first
+        measurement starts the filter instead (:meth:`start`, with ``applied_flow``, the
+        flow applied over the sample before it, if known)."""
         if not math.isfinite(y):
             raise ValueError(f"measured level must be finite, got {y}")
+        if not self.started:
+            self.start(y, applied_flow)
+            return
         S = float((H @ self.P @ H.T)[0, 0]) + self.tuning.R
         K = (self.P @ H.T) / S
         self.innovation = float(y - self.level)
@@ -134,6 +163,8 @@ class OffsetFreeFilter(ABC):
         """Time update over one sample with the applied inlet flow ``u`` [m^3/s]."""
         if not math.isfinite(u):
             raise ValueError(f"applied inlet flow must be finite, got {u}")
+        if not self.started:
+            return  # nothing to propagate before the first measurement
         F = self._jacobian(self.z, u)
         self.z = self._transition(self.z, u)
         self.P = F @ self.P @ F.T + self.tuning.Q_w
@@ -147,6 +178,10 @@ class OffsetFreeFilter(ABC):
         self.P = 0.5 * (self.P + self.P.T)
 
     # -- model-specific ---------------------------------------------------------------
+    @abstractmethod
+    def steady_state_inflow(self, level: float) -> float:
+        """Total inflow u + d [m^3/s] that holds ``level`` [m] in the design model."""
+
     @abstractmethod
     def _to_state(self, level: float) -> float:
         ...
@@ -175,6 +210,10 @@ class ExtendedKalmanFilter(OffsetFreeFilter):
         self._f = ca.Function("ekf_transition", [z, u], [z_next, ca.jacobian(z_next, z)])
         super().__init__(params, tuning)
 
+    def steady_state_inflow(self, level: float) -> float:
+        """x = x + T_s (q - k_v sqrt(x)) / A(x)  =>  q = k_v sqrt(max(x, floor))."""
+        return float(outflow(level, self.params, DESIGN_LEVEL_FLOOR))
+
     def _to_state(self, level: float) -> float:
         return float(level)
 
@@ -197,6 +236,11 @@ class LinearKalmanFilter(OffsetFreeFilter):
         self.model = linearise(params) if model is None else model
         self.F = np.array([[self.model.a_d, self.model.b_d], [0.0, 1.0]])
         super().__init__(params, tuning)
+
+    def steady_state_inflow(self, level: float) -> float:
+        """dx = a_d dx + b_d (du + d)  =>  q = q_L + (1 - a_d) dx / b_d."""
+        m = self.model
+        return m.q_L + (1.0 - m.a_d) * (level - m.h_L) / m.b_d
 
     def _to_state(self, level: float) -> float:
         return float(level) - self.model.h_L

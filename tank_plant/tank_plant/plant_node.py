@@ -45,6 +45,9 @@ NS_PER_S = 1_000_000_000
 #: (wall seconds): the clock subscriptions of rclpy are best-effort.
 CLOCK_REPEAT = 0.05
 WATCHDOG_PERIOD = 0.005
+#: Until the first command: checked this often, logged at most once per WAITING_LOG_PERIOD [wall s].
+WAITING_CHECK_PERIOD = 0.5
+WAITING_LOG_PERIOD = 5.0
 
 
 PLANT_SPECS = [
@@ -105,7 +108,9 @@ class PlantNode(Node):
         self.finished = False
         self._warn_at = 0.0
         self._last_warning = ""
+        self._failsafe_logged = False
         steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(WAITING_CHECK_PERIOD, self._on_waiting_for_command, clock=steady)
         if self.mode == "realtime":
             self._wall_start = time.monotonic()
             self.create_timer(self.params.T_s, self._on_realtime_sample, clock=steady)
@@ -166,6 +171,7 @@ class PlantNode(Node):
     # -- the sample ------------------------------------------------------------------
     def _publish_sample(self) -> None:
         sample = self.process.sample(self.t)
+        self._log_valve_state()
         self.pub_applied.publish(Float64(data=sample.applied_flow))
         self.pub_level.publish(Float64(data=sample.measured_level))
         self.pub_true_level.publish(Float64(data=sample.true_level))
@@ -190,6 +196,7 @@ class PlantNode(Node):
     def _on_command(self, msg: Float64) -> None:
         value = finite_float(msg.data)
         reason = self.process.command(msg.data if value is None else value, self._command_time())
+        self._log_valve_state()
         if reason:
             self._last_warning = reason
             self._warn(reason)
@@ -207,6 +214,32 @@ class PlantNode(Node):
         if now - self._warn_at >= 1.0:  # throttled: at most one warning a second
             self._warn_at = now
             self.get_logger().warning(text)
+
+    def _log_valve_state(self) -> None:
+        """WARN when the fail-safe engages and when a command releases it."""
+        p = self.process
+        if p.failsafe_active == self._failsafe_logged:
+            return
+        self._failsafe_logged = p.failsafe_active
+        if p.failsafe_active:
+            self.get_logger().warning(
+                f"fail-safe engaged at t = {p.t:.1f} s: no valid command on {self.sub_command.topic_name} for "
+                f"{p.valve.command_timeout} s; valve set to failsafe_flow = {p.valve.failsafe_flow} m^3/s")
+        else:
+            self.get_logger().warning(f"fail-safe released at t = {p.t:.1f} s: valid command received, "
+                                      f"valve at {p.flow} m^3/s")
+
+    def _on_waiting_for_command(self) -> None:
+        """Until the first valid command, say so (throttled): the valve holds its initial flow
+        and goes to the fail-safe flow after command_timeout."""
+        p = self.process
+        running = self.mode == "realtime" or self.running
+        if running and p.commands_applied == 0:
+            self.get_logger().warning(
+                f"waiting for the first command on {self.sub_command.topic_name} "
+                f"({self.sub_command.get_publisher_count()} publishers): valve at {p.flow} m^3/s, "
+                f"fail-safe flow {p.valve.failsafe_flow} m^3/s after {p.valve.command_timeout} s without one",
+                throttle_duration_sec=WAITING_LOG_PERIOD)
 
     # -- realtime and accelerated ------------------------------------------------------
     def _on_realtime_sample(self) -> None:

@@ -17,9 +17,16 @@ from tank_plant.model import TankParameters, steady_state_flow
 from tank_plant.simulator import Disturbance, TankSimulator
 
 
+def resting_flow(h: float, disturbance: float, params: TankParameters) -> float:
+    """The valve's flow that holds ``h`` [m] at rest together with the unmeasured
+    ``disturbance`` [m^3/s]: k_v*sqrt(h) - d, clipped into [q_min, q_max] (where no valve
+    flow can hold ``h``, the nearest one)."""
+    return min(max(float(steady_state_flow(h, params)) - disturbance, params.q_min), params.q_max)
+
+
 @dataclass(frozen=True)
 class ValveSettings:
-    """``initial_flow`` [m^3/s] (None: the steady state of the initial level);
+    """``initial_flow`` [m^3/s] (None: :func:`resting_flow` at the initial level);
     ``command_timeout`` [s] (> 0); ``failsafe_flow`` [m^3/s] within the input bounds."""
 
     initial_flow: float | None
@@ -51,9 +58,11 @@ class PlantProcess:
         valve.check(params)
         self.params, self.valve = params, valve
         self.tank = TankSimulator(params, h0, disturbance=disturbance, noise_std=noise_std, seed=seed, t0=t0)
-        self.flow = float(steady_state_flow(h0, params)) if valve.initial_flow is None else valve.initial_flow
+        self.flow = resting_flow(h0, self.tank.disturbance(t0), params) if valve.initial_flow is None \
+            else valve.initial_flow
         self.last_command_time = t0
         self.failsafe_active = False
+        self.commands_applied = 0  # valid commands, clipped or not
         self.commands_clamped = 0
         self.commands_ignored = 0
         self._volume_in = 0.0
@@ -74,6 +83,7 @@ class PlantProcess:
         p = self.params
         clipped = min(max(float(value), p.q_min), p.q_max)
         self._set_flow(clipped)
+        self.commands_applied += 1
         self.last_command_time = t
         self.failsafe_active = False
         if clipped != value:
