@@ -44,7 +44,7 @@ from tank_mpc.settings import SETTING_NAMES, MPCSettings, MPCSolution, safe_inpu
 from tank_plant.model import steady_state_flow
 from tank_plant.params import package_config, read_parameter_files
 from tank_plant.ros_interface import (
-    APPLIED_FLOW_FIELD, DATA_QOS, DEFAULT_NAMESPACE, ESTIMATE_FIELDS, EVENT_QOS, LATCHED_QOS, ParameterSpec, Topics,
+    APPLIED_FLOW_FIELD, COMMAND_QOS, DATA_QOS, FirstDelivery, DEFAULT_NAMESPACE, ESTIMATE_FIELDS, EVENT_QOS, LATCHED_QOS, ParameterSpec, Topics,
     accepted, check_choices, declare_parameters, declare_tank_parameters, diagnostic_array, diagnostic_status, finite_float, publishers_matched, rejected, run_node,
 )
 
@@ -103,8 +103,13 @@ class ControllerNode(Node):
         self.pub_mode = self.create_publisher(String, Topics.CONTROLLER_MODE, LATCHED_QOS)
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, Topics.DIAGNOSTICS, EVENT_QOS)
         self.sub_estimate = self.create_subscription(JointState, Topics.STATE_ESTIMATE, self._on_estimate, DATA_QOS)
-        self.create_subscription(Float64, Topics.SETPOINT, self._on_setpoint, LATCHED_QOS)
-        self.create_subscription(JointTrajectory, Topics.REFERENCE_TRAJECTORY, self._on_trajectory, LATCHED_QOS)
+        # Each reference topic twice: latched, so a controller that starts late still gets the
+        # current reference, and volatile, so that `ros2 topic pub` with its default QoS is heard
+        # too. A latched publisher reaches both; FirstDelivery takes its message once.
+        self.reference_once = FirstDelivery()
+        for qos in (LATCHED_QOS, COMMAND_QOS):
+            self.create_subscription(Float64, Topics.SETPOINT, self._once(self._on_setpoint), qos)
+            self.create_subscription(JointTrajectory, Topics.REFERENCE_TRAJECTORY, self._once(self._on_trajectory), qos)
         self.clock_subscription = self.create_subscription(ClockMsg, Topics.CLOCK, self._on_clock, CLOCK_QOS)
 
         self.estimate: Estimate | None = None
@@ -179,6 +184,12 @@ class ControllerNode(Node):
         elif self.due_since is not None:
             self._run_sample()
 
+    def _once(self, callback):
+        def take(msg, message_info) -> None:
+            if self.reference_once.first(message_info):
+                callback(msg)
+        return take
+
     def _on_setpoint(self, msg: Float64) -> None:
         value = finite_float(msg.data)
         if value is None:
@@ -222,7 +233,7 @@ class ControllerNode(Node):
             self._warn(message)
             level, profile = DiagnosticStatus.WARN, profile.clipped(s.h_min, s.h_max)
         self.reference, self.reference_source = profile, source
-        self._publish_status(level, message, {"reference_source": source})
+        self._publish_status(level, message, {"reference_source": source, "reference_levels_m": list(profile.levels)})
 
     # -- the sample ------------------------------------------------------------------------
     def _on_sample_timer(self) -> None:

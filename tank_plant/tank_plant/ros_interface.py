@@ -11,6 +11,7 @@ import math
 import signal
 import sys
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -67,6 +68,28 @@ LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=R
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 #: Diagnostics, predictions, /clock: reliable, volatile (the ROS convention for /diagnostics).
 EVENT_QOS = DATA_QOS
+#: What ``ros2 topic pub`` offers unless told otherwise (its preset ``default``): reliable,
+#: volatile, keep last 10. A command subscription with it accepts volatile and latched publishers.
+COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+
+
+class FirstDelivery:
+    """Takes each message once when two subscriptions of one node (a latched and a volatile
+    one) may both receive it: a message is identified by its publication's source timestamp
+    and sequence number (the same on every subscription it reaches); the last ``memory``
+    identities are kept."""
+
+    def __init__(self, memory: int = 64) -> None:
+        self._seen: deque[tuple[int, int | None]] = deque(maxlen=memory)
+
+    def first(self, message_info: Mapping[str, Any]) -> bool:
+        """True the first time a message with this ``message_info`` is seen."""
+        key = (message_info.get("source_timestamp"), message_info.get("publication_sequence_number"))
+        if key in self._seen:
+            return False
+        self._seen.append(key)
+        return True
 
 
 #: Every topic of one tank's stack: (name, message type, QoS its publisher offers).
