@@ -8,6 +8,7 @@
   <license>Apache-2.0</license>
 
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>trajectory_msgs</exec_depend>
@@ -18,15 +19,19 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>tank_plant</exec_depend>
   <exec_depend>tank_estimator</exec_depend>
   <exec_depend>tank_mpc</exec_depend>
 
-  <!-- The following come from pip (requirements.txt); they have no rosdep key
-       (e.g. python3-casadi does not exist), so rosdep must skip them:
-       rosdep install ... --skip-keys "rosbags matplotlib" -->
+  <!-- From PyPI, by requirements-ros.txt (README, "With a real ROS 2 Jazzy install").
+       None of them has a rosdep key in rosdistro's rosdep/python.yaml, so rosdep must
+       skip them: the README's rosdep command names each in its skip-keys option.
+       rosbags reads and writes the bags; mcap and mcap-ros2-support (the MCAP library
+       of Foxglove and its ROS 2 decoder) read them as Foxglove and PlotJuggler do. -->
   <exec_depend>rosbags</exec_depend>
-  <exec_depend>matplotlib</exec_depend>
+  <exec_depend>mcap</exec_depend>
+  <exec_depend>mcap-ros2-support</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

@@ -18,8 +18,9 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>tank_plant</exec_depend>
 
-  <!-- From pip (no rosdep key): the model is written once for floats and CasADi symbols. -->
-  <exec_depend>casadi</exec_depend>
+  <!-- From PyPI, by requirements-ros.txt; casadi-pip is the rosdep key of rosdistro's
+       rosdep/python.yaml (see tank_plant/package.xml). -->
+  <exec_depend>casadi-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

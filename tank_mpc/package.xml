@@ -8,6 +8,7 @@
   <license>Apache-2.0</license>
 
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>trajectory_msgs</exec_depend>
@@ -20,10 +21,11 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>tank_plant</exec_depend>
 
-  <!-- The following come from pip (requirements.txt); they have no rosdep key
-       (e.g. python3-casadi does not exist), so rosdep must skip them:
-       rosdep install ... --skip-keys "casadi osqp" -->
-  <exec_depend>casadi</exec_depend>
+  <!-- From PyPI, by requirements-ros.txt (README, "With a real ROS 2 Jazzy install").
+       casadi-pip is the rosdep key of rosdistro's rosdep/python.yaml. osqp has no rosdep
+       key (neither python3-osqp-pip nor osqp-pip exists), so rosdep must skip it: the
+       README's rosdep command names it in its skip-keys option. -->
+  <exec_depend>casadi-pip</exec_depend>
   <exec_depend>osqp</exec_depend>
 
   <test_depend>python3-pytest</test_depend>

@@ -20,8 +20,11 @@
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
 
-  <!-- From pip (no rosdep key): the model is written once for floats and CasADi symbols. -->
-  <exec_depend>casadi</exec_depend>
+  <!-- From PyPI, by requirements-ros.txt (README, "With a real ROS 2 Jazzy install").
+       casadi-pip is the rosdep key of rosdistro's rosdep/python.yaml: with the virtual
+       environment active, rosdep finds casadi there and installs nothing.
+       The model is written once for floats and CasADi symbols. -->
+  <exec_depend>casadi-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 
