@@ -40,7 +40,7 @@ test: setup
 	exit $$rc
 
 colcon: setup
-	$(VENV)/bin/colcon build --base-paths $(PACKAGES) --build-base build --install-base install
+	$(PY) -m colcon build --base-paths $(PACKAGES) --build-base build --install-base install
 
 bench: setup
 	$(PIP) install -r requirements-bench.txt -c constraints.txt
