@@ -1,5 +1,6 @@
 """Shared pytest fixtures for the tank MPC stack."""
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -7,52 +8,32 @@ from typing import NamedTuple
 
 import pytest
 
-PACKAGES = ('tank_plant', 'tank_estimator', 'tank_mpc', 'tank_bringup_scripts')
-
-
-def repo_root() -> Path:
-    """Top-level directory of the repository."""
-    return Path(__file__).resolve().parent.parent
+from ros_harness import PACKAGES, REPO
 
 
 class ColconInstall(NamedTuple):
-    install_base: Path
-    env: dict  # full environment, as after `source install/setup.bash`
+    workspace: Path  # <ws>, with src/ (a copy of the four packages), build/, install/, log/
+    install_base: Path  # <ws>/install
+    python: Path  # the interpreter colcon ran with: the installed scripts' shebang
 
 
-@pytest.fixture(scope='session')
+@pytest.fixture(scope="session")
 def colcon_install(tmp_path_factory) -> ColconInstall:
-    """colcon-build the four packages once per session into a temp dir.
-
-    Uses the colcon of the running interpreter's venv, so script shebangs point
-    at that same python. Returns the (isolated) install base and an env dict with
-    AMENT_PREFIX_PATH, PYTHONPATH and PATH set like `source install/setup.bash`.
-    """
-    work = tmp_path_factory.mktemp('colcon')
-    build_base, install_base, log_base = work / 'build', work / 'install', work / 'log'
-    colcon = Path(sys.prefix) / 'bin' / 'colcon'
-    cmd = [str(colcon), '--log-base', str(log_base), 'build',
-           '--base-paths', *[str(repo_root() / p) for p in PACKAGES],
-           '--build-base', str(build_base), '--install-base', str(install_base)]
-    proc = subprocess.run(cmd, cwd=work, capture_output=True, text=True, timeout=600)
+    """The README's build, once per session: the four packages copied into <ws>/src, then
+    ``python -m colcon build`` in <ws> by this venv's python, as with the venv activated (PATH
+    and VIRTUAL_ENV), in an environment with nothing of ROS in it (no AMENT_PREFIX_PATH,
+    PYTHONPATH or COLCON_PREFIX_PATH). The scripts colcon installs get this python as their
+    shebang, so they find rclpy and the solvers without the venv being active."""
+    workspace = tmp_path_factory.mktemp("tank_ws")
+    for pkg in PACKAGES:
+        shutil.copytree(REPO / pkg, workspace / "src" / pkg, ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
+    venv = Path(sys.prefix)
+    env = {"HOME": os.environ["HOME"], "PATH": f"{venv / 'bin'}:/usr/bin:/bin", "VIRTUAL_ENV": str(venv)}
+    proc = subprocess.run([sys.executable, "-m", "colcon", "build"], cwd=workspace, env=env, capture_output=True,
+                          text=True, timeout=600)
     if proc.returncode != 0:
-        pytest.fail(f'colcon build failed ({proc.returncode}):\n'
-                    f'{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}')
-
-    pyver = f'python{sys.version_info.major}.{sys.version_info.minor}'
-    prefixes = [str(install_base / p) for p in PACKAGES]
-    site = [str(install_base / p / 'lib' / pyver / 'site-packages') for p in PACKAGES]
-
-    def prepend(var, items):
-        old = os.environ.get(var)
-        return os.pathsep.join(items + ([old] if old else []))
-
-    env = dict(os.environ)
-    env['AMENT_PREFIX_PATH'] = prepend('AMENT_PREFIX_PATH', prefixes)
-    env['COLCON_PREFIX_PATH'] = prepend('COLCON_PREFIX_PATH', [str(install_base)])
-    env['PYTHONPATH'] = prepend('PYTHONPATH', site)
-    env['PATH'] = prepend('PATH', [str(Path(sys.prefix) / 'bin')])
-    return ColconInstall(install_base, env)
+        pytest.fail(f"colcon build failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}")
+    return ColconInstall(workspace, workspace / "install", Path(sys.executable))
 
 
 @pytest.fixture

@@ -22,6 +22,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
+#: The four ament_python packages of the repository, in their dependency order.
+PACKAGES = ("tank_plant", "tank_estimator", "tank_mpc", "tank_bringup_scripts")
 _domains = itertools.count((os.getpid() * 7) % 90)
 _held: dict[int, object] = {}  # domain id -> the open lock file that reserves it for this process
 
