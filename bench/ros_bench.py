@@ -79,7 +79,7 @@ class Observer:
         from rclpy.executors import SingleThreadedExecutor
         from std_msgs.msg import Float64
 
-        from tank_plant.ros_interface import DATA_QOS
+        from tank_plant.ros.names import DATA_QOS
 
         self.rclpy = rclpy
         self.context = rclpy.Context()

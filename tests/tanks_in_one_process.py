@@ -18,8 +18,7 @@ from tank_bringup_scripts.reference_publisher import ReferencePublisher
 from tank_estimator.estimator_node import EstimatorNode
 from tank_mpc.controller_node import ControllerNode
 from tank_plant.plant_node import PlantNode
-from tank_plant.ros_interface import run_nodes
-
+from tank_plant.ros.runner import run_nodes
 NODES = {"reference": ReferencePublisher, "estimator": EstimatorNode, "controller": ControllerNode,
          "plant": PlantNode}
 

@@ -164,7 +164,7 @@ import rclpy
 from rclpy.node import Node
 from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Float64
-from tank_plant.ros_interface import DATA_QOS
+from tank_plant.ros.names import DATA_QOS
 rclpy.init()
 node = Node("remote_intruder")
 pub = node.create_publisher(Float64, "/tank/inlet_flow", DATA_QOS)

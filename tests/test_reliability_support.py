@@ -34,8 +34,7 @@ from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Float64
 
 from ros_harness import NodeProcess, wait_for
-from tank_plant.ros_interface import DATA_QOS, LATCHED_QOS
-
+from tank_plant.ros.names import DATA_QOS, LATCHED_QOS
 Q_MIN, Q_MAX, DQ_MAX, H_MAX = 0.0, 0.1, 0.01, 2.0
 #: Slack of the bound checks on published inlet flows [m^3/s] (the controllers clip exactly).
 TOL = 1e-9
@@ -349,7 +348,7 @@ import sys, time
 import rclpy
 from rclpy.node import Node
 from std_msgs.msg import Float64
-from tank_plant.ros_interface import DATA_QOS
+from tank_plant.ros.names import DATA_QOS
 topic, n, seconds, value = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4])
 rclpy.init()
 node = Node("burst")

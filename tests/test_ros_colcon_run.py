@@ -124,7 +124,7 @@ def _run_in_fresh_shell(colcon_install, command: list[Path | str], ros_env: dict
 def test_controller_from_a_fresh_shell_publishes(colcon_install, ros2_pkg, ros_env, tmp_path, stop_at_teardown):
     from std_msgs.msg import String
 
-    from tank_plant.ros_interface import LATCHED_QOS
+    from tank_plant.ros.names import LATCHED_QOS
 
     controller = _executable(ros2_pkg, "tank_mpc", "controller")
     params = [_config(ros2_pkg, "tank_plant", "tank.yaml"), _config(ros2_pkg, "tank_mpc", "controller.yaml")]

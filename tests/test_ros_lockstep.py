@@ -22,8 +22,8 @@ from tank_bringup_scripts.scenario import paper_scenario
 from tank_estimator.filters import load_estimator_tuning
 from tank_mpc.settings import load_mpc_settings
 from tank_plant.model import load_tank_parameters
-from tank_plant.ros_interface import STACK_TOPICS, resolve
-
+from rclpy.expand_topic_name import expand_topic_name
+from tank_plant.ros.names import STACK_TOPICS
 pytestmark = pytest.mark.ros
 
 MODES = ("nmpc", "lmpc")
@@ -33,7 +33,7 @@ TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 #: Published once per sample in lockstep: plant (3), estimator (3), controller (2), /clock.
 PER_SAMPLE = ("level", "true_level", "applied_inlet_flow", "state_estimate", "level_estimate",
               "disturbance_estimate", "inlet_flow", "predicted_level")
-TYPES = {resolve(NS, name): type_name for name, type_name, _ in STACK_TOPICS}
+TYPES = {expand_topic_name(name, "probe", NS): type_name for name, type_name, _ in STACK_TOPICS}
 
 
 def run_lockstep(mode: str, workdir: Path, echo: bool) -> dict:
@@ -62,7 +62,7 @@ def run_lockstep(mode: str, workdir: Path, echo: bool) -> dict:
         if echo_process is not None:
             # the recorder has every message once the run is over; give the echo a moment too
             try:
-                wait_for(lambda: len(echo_process.messages(resolve(NS, "true_level"))) >= SAMPLES
+                wait_for(lambda: len(echo_process.messages(expand_topic_name("true_level", "probe", NS))) >= SAMPLES
                          or not echo_process.alive(), 5, "the echo to see every sample")
             except AssertionError:
                 pass  # test_bag_counts_equal_what_an_echo_saw reports the difference
@@ -162,10 +162,10 @@ def test_bag_counts_types_and_stamps(runs, mode):
         counts = {c.topic: c.msgcount for c in reader.connections}
         stamps = [stamp for _, stamp, _ in reader.messages()]
     for name in PER_SAMPLE:
-        assert counts[resolve(NS, name)] == SAMPLES, name
-    assert counts[resolve(NS, "reference_trajectory")] == 1
-    assert counts[resolve(NS, "controller_mode")] == 1
-    assert counts[resolve(NS, "setpoint")] == 0  # the paper reference has 3 breakpoints: a trajectory
+        assert counts[expand_topic_name(name, "probe", NS)] == SAMPLES, name
+    assert counts[expand_topic_name("reference_trajectory", "probe", NS)] == 1
+    assert counts[expand_topic_name("controller_mode", "probe", NS)] == 1
+    assert counts[expand_topic_name("setpoint", "probe", NS)] == 0  # the paper reference has 3 breakpoints: a trajectory
     assert min(stamps) >= 0
     assert max(stamps) <= 400_000_000_000, f"stamp {max(stamps)} ns is not sim time"
     # /clock: once per sample (plus repeats while a command is awaited), every t_k once in order
@@ -185,7 +185,7 @@ def test_bag_counts_equal_what_an_echo_saw(runs, mode):
     bag, echo = runs[mode][0]["bag"], runs[mode][0]["echo_counts"]
     with Reader(bag) as reader:
         counts = {c.topic: c.msgcount for c in reader.connections}
-    for topic in [resolve(NS, n) for n in PER_SAMPLE] + ["/clock", "/tank/reference_trajectory", "/tank/controller_mode"]:
+    for topic in [expand_topic_name(n, "probe", NS) for n in PER_SAMPLE] + ["/clock", "/tank/reference_trajectory", "/tank/controller_mode"]:
         assert counts[topic] == echo.get(topic, 0), f"{topic}: bag {counts[topic]}, echo {echo.get(topic, 0)}"
 
 

@@ -17,8 +17,7 @@ from std_msgs.msg import Float64
 from ros_harness import REPO, NodeProcess, RosClient, next_domain_id, ros_environment
 from test_core_start_anywhere import BUMP_LIMIT, START_LEVELS, resting_disturbance
 from tank_plant.model import load_tank_parameters
-from tank_plant.ros_interface import DATA_QOS, EVENT_QOS
-
+from tank_plant.ros.names import DATA_QOS
 pytestmark = pytest.mark.ros
 
 MODES = ("nmpc", "lmpc")
@@ -49,8 +48,8 @@ def test_start_at_rest_anywhere_is_bumpless_through_the_graph(tmp_path: Path):
         # the plants start once the probe subscribes to every topic they publish
         for topic in ("level", "applied_inlet_flow"):
             client.node.create_subscription(Float64, f"{ns}/{topic}", lambda m: None, DATA_QOS)
-        client.node.create_subscription(Clock, f"{ns}/clock", lambda m: None, EVENT_QOS)
-    client.node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: None, EVENT_QOS)
+        client.node.create_subscription(Clock, f"{ns}/clock", lambda m: None, DATA_QOS)
+    client.node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: None, DATA_QOS)
     process = NodeProcess([sys.executable, str(REPO / "tests" / "tanks_in_one_process.py"), str(spec_file)],
                           env, tmp_path / "tanks.log")
     try:

@@ -9,8 +9,8 @@ import pytest
 
 from ros_harness import STACK_NODES as NODES
 from ros_harness import Echo, RosClient, start_node, start_stack, stop_all, wait_for
-from tank_plant.ros_interface import STACK_TOPICS, resolve
-
+from rclpy.expand_topic_name import expand_topic_name
+from tank_plant.ros.names import STACK_TOPICS
 pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning")]
 
 RATE = 10.0  # accelerated plant: sim seconds per wall second (the default)
@@ -30,7 +30,7 @@ def values(record):
 
 
 def test_topics_types_units_and_sample_clock(ros_env, tmp_path, stop_at_teardown):
-    topics = [resolve("/tank", t) for t in TYPES if not t.startswith("/")] + ["/diagnostics", "/clock"]
+    topics = [expand_topic_name(t, "probe", "/tank") for t in TYPES if not t.startswith("/")] + ["/diagnostics", "/clock"]
     topics.remove("/tank/setpoint")  # the paper reference is a trajectory: no setpoint publisher
     echo = Echo(topics, ros_env, tmp_path / "echo.log", use_sim_time=True)
     stop_at_teardown.append(echo)

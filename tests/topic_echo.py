@@ -14,8 +14,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
-from tank_plant.ros_interface import message_class
-
+from tank_plant.ros.names import message_class
 LATCHED = {"setpoint", "reference_trajectory", "controller_mode"}
 
 

@@ -12,8 +12,8 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import Trigger
 
-from tank_plant.ros_interface import EVENT_QOS, Topics, resolve
-
+from rclpy.expand_topic_name import expand_topic_name
+from tank_plant.ros.names import DATA_QOS, Topics
 PROGRESS_PERIOD = 1.0
 
 
@@ -41,16 +41,16 @@ class Monitor:
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
         self.quiet = quiet
-        self.controller = resolve(namespace, "controller")
-        self.estimator = resolve(namespace, "estimator")
+        self.controller = expand_topic_name("controller", "probe", namespace)
+        self.estimator = expand_topic_name("estimator", "probe", namespace)
         self.controller_has_reference = False
         self.controller_connected = False
         self.estimator_connected = False
-        self.plant = resolve(namespace, "plant")
+        self.plant = expand_topic_name("plant", "probe", namespace)
         self.plant_sample: tuple[float, float] | None = None  # (sim time [s], true level [m]) of the latest sample
         self.samples: list[ProgressLine] = []  # one per sample the controller has solved
-        self.node.create_subscription(DiagnosticArray, Topics.DIAGNOSTICS, self._on_diagnostics, EVENT_QOS)
-        self.start_client = self.node.create_client(Trigger, resolve(namespace, "plant/start"))
+        self.node.create_subscription(DiagnosticArray, Topics.DIAGNOSTICS, self._on_diagnostics, DATA_QOS)
+        self.start_client = self.node.create_client(Trigger, expand_topic_name("plant/start", "probe", namespace))
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         for status in msg.status:

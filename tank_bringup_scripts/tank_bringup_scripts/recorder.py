@@ -23,8 +23,10 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
-from tank_plant.ros_interface import STACK_TOPICS, ParameterSpec, declare_parameters, message_class, resolve, run_node
-
+from MISSING import resolve
+from tank_plant.ros.names import STACK_TOPICS, message_class
+from tank_plant.ros.parameters import ParameterSpec, declare_parameters
+from tank_plant.ros.runner import run_node
 SPECS = [
     ParameterSpec("bag", "output bag directory (must not exist)", read_only=True),
     ParameterSpec("topics", "relative topic names to record; empty: all of the stack", read_only=True),

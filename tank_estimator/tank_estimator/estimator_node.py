@@ -27,19 +27,23 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.time import Time
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String
 
 from tank_estimator.filters import TUNING_NAMES, EstimatorTuning, make_filter
+from tank_estimator.pairing import PairingResult, SamplePairing
+from tank_plant.estimate import StateEstimate
+from tank_plant.modes import DESIGN_MODELS, design_model
 from tank_plant.params import package_config, read_parameter_files
-from tank_plant.ros_interface import (
-    APPLIED_FLOW_FIELD, DATA_QOS, DEFAULT_NAMESPACE, ESTIMATE_FIELDS, EVENT_QOS, LATCHED_QOS, ParameterSpec, Topics,
-    accepted, declare_parameters, declare_tank_parameters, diagnostic_array, diagnostic_status, finite_float, publishers_matched, rejected, run_node,
-)
+from tank_plant.ros.diagnostics import diagnostic_array, diagnostic_status
+from tank_plant.ros.graph import publishers_matched
+from tank_plant.ros.names import DATA_QOS, DEFAULT_NAMESPACE, LATCHED_QOS, Topics
+from tank_plant.ros.parameters import ParameterSpec, accepted, declare_parameters, declare_tank_parameters, rejected
+from tank_plant.ros.runner import run_node
 
-#: The design model of each controller mode.
-MODE_MODELS = {"nmpc": "nonlinear", "lmpc": "linear"}
-FLOW_TOLERANCE = 1e-9
+#: How often a measurement's wait for its applied flow is checked [wall s].
+INPUT_WAIT_PERIOD = 0.01
 
 ESTIMATOR_SPECS = [
     ParameterSpec(TUNING_NAMES["q_h"], "process noise of the level Q_w[0,0] [m^2]", minimum=0.0),
@@ -56,7 +60,7 @@ TUNABLE = {TUNING_NAMES["q_h"], TUNING_NAMES["q_d"], TUNING_NAMES["R"]}
 
 
 class EstimatorNode(Node):
-    """Offset-free estimation (see the module docstring)."""
+    """Offset-free estimation (see the module docstring): the policy is :class:`SamplePairing`."""
 
     def __init__(self, **kwargs) -> None:
         super().__init__("estimator", namespace=kwargs.pop("namespace", DEFAULT_NAMESPACE), **kwargs)
@@ -64,32 +68,23 @@ class EstimatorNode(Node):
         defaults = read_parameter_files([package_config("tank_estimator", "estimator.yaml")])
         self.values = declare_parameters(self, ESTIMATOR_SPECS, defaults)
         self.tuning = EstimatorTuning.from_mapping(self.values, source="estimator parameters")
-        self.filters = {model: make_filter(model, self.params, self.tuning) for model in ESTIMATE_FIELDS}
+        self.pairing = SamplePairing(self.params, {m: make_filter(m, self.params, self.tuning) for m in DESIGN_MODELS},
+                                     self.values["measurement_margin"])
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self.pub_estimate = self.create_publisher(JointState, Topics.STATE_ESTIMATE, DATA_QOS)
         self.pub_level = self.create_publisher(Float64, Topics.LEVEL_ESTIMATE, DATA_QOS)
         self.pub_disturbance = self.create_publisher(Float64, Topics.DISTURBANCE_ESTIMATE, DATA_QOS)
-        self.pub_diagnostics = self.create_publisher(DiagnosticArray, Topics.DIAGNOSTICS, EVENT_QOS)
+        self.pub_diagnostics = self.create_publisher(DiagnosticArray, Topics.DIAGNOSTICS, DATA_QOS)
         self.inputs = [self.create_subscription(Float64, Topics.APPLIED_FLOW, self._on_applied_flow, DATA_QOS),
                        self.create_subscription(Float64, Topics.LEVEL, self._on_level, DATA_QOS)]
         self.create_subscription(String, Topics.CONTROLLER_MODE, self._on_mode, LATCHED_QOS)
 
-        self.active_model = MODE_MODELS["nmpc"]
-        self.initialised = False  # a first measurement has been used
-        self.pending_flow: float | None = None  # applied flow received since the last measurement
-        self.last_flow: float | None = None  # the flow the filters were last propagated with
-        self.waiting: tuple[float, float] | None = None  # (measured level, wall time it arrived)
-        self.last_good_ns: int | None = None
-        self.rejected_measurements = 0
-        self.rejected_flows = 0
-        self.superseded_measurements = 0  # a newer level arrived before the applied flow of the older
-        self.predicted_samples = 0  # samples propagated without a measurement
-        self.measurements = 0
-        self._warned_at = 0.0
+        self.active_model = design_model("nmpc")
+        self.last_good: Time | None = None  # node-clock time of the last estimate
         self._last_problem = ""
         steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self.create_timer(0.01, self._on_wait_timer, clock=steady)
+        self.create_timer(INPUT_WAIT_PERIOD, self._on_wait_timer, clock=steady)
         self.create_timer(1.0, self._publish_diagnostics, clock=steady)
         self.get_logger().info("estimator ready: EKF (nonlinear) and KF (linear) on (level, disturbance)")
 
@@ -102,112 +97,54 @@ class EstimatorNode(Node):
         except ValueError as exc:
             return rejected(str(exc))
         self.values, self.tuning = values, tuning
-        for f in self.filters.values():
+        self.pairing.measurement_margin = values["measurement_margin"]
+        for f in self.pairing.filters.values():
             f.tuning = tuning
         return accepted()
 
-    # -- inputs ------------------------------------------------------------------------
-    def _problem(self, text: str) -> None:
-        self._last_problem = text
-        now = time.monotonic()
-        if now - self._warned_at >= 1.0:
-            self._warned_at = now
-            self.get_logger().warning(text)
-
+    # -- inputs: messages in, one call, messages out ------------------------------------
     def _on_mode(self, msg: String) -> None:
-        if msg.data in MODE_MODELS:
-            self.active_model = MODE_MODELS[msg.data]
-        else:
-            self._problem(f"ignored unknown controller mode {msg.data!r}")
+        try:
+            self.active_model = design_model(msg.data)
+        except ValueError as exc:
+            self._handle(PairingResult(problem=f"ignored controller mode: {exc}"))
 
     def _on_applied_flow(self, msg: Float64) -> None:
-        value = finite_float(msg.data)
-        p = self.params
-        if value is None or not p.q_min - FLOW_TOLERANCE <= value <= p.q_max + FLOW_TOLERANCE:
-            self.rejected_flows += 1
-            self._problem(f"rejected applied inlet flow {msg.data!r} (bounds [{p.q_min}, {p.q_max}] m^3/s)")
-            return
-        if self.pending_flow is not None:  # the last sample's measurement never came: predict through it
-            self._predict(self.pending_flow)
-        self.pending_flow = value
-        if self.waiting is not None:
-            y, _ = self.waiting
-            self.waiting = None
-            self._update(y)
+        self._handle(self.pairing.applied_flow(msg.data))
 
     def _on_level(self, msg: Float64) -> None:
-        value = finite_float(msg.data)
-        margin = self.values["measurement_margin"]
-        if value is None or not -margin <= value <= self.params.h_max + margin:
-            self.rejected_measurements += 1
-            self._problem(f"rejected measured level {msg.data!r}: not a finite level in "
-                          f"[{-margin}, {self.params.h_max + margin}] m")
-            if self.pending_flow is not None:  # its sample's flow: predict through the sample, no correction
-                self._predict(self.pending_flow)
-            return
-        if self.pending_flow is None:
-            if self.waiting is not None:  # no flow since the last one (duplicates, a burst): the newer supersedes it
-                self.superseded_measurements += 1
-                self._problem("more than one measured level per applied flow: kept only the newest")
-            self.waiting = (value, time.monotonic())
-            return
-        self._update(value)
+        self._handle(self.pairing.level(msg.data, time.monotonic()))
 
     def _on_wait_timer(self) -> None:
-        if self.waiting is not None and time.monotonic() - self.waiting[1] >= self.values["input_wait"]:
-            y, _ = self.waiting
-            self.waiting = None
-            self._update(y)
+        self._handle(self.pairing.expire(time.monotonic(), self.values["input_wait"]))
 
-    # -- the update ----------------------------------------------------------------------
-    def _predict(self, flow: float) -> None:
-        """A sample without a usable measurement: propagate with its applied flow only (the
-        published estimate stays the last good one and ages towards stale)."""
-        self.pending_flow = None
-        if self.initialised:
-            for f in self.filters.values():
-                f.propagate(flow)
-            self.predicted_samples += 1
-        self.last_flow = flow
+    def _handle(self, result: PairingResult) -> None:
+        if result.problem:
+            self._last_problem = result.problem
+            self.get_logger().warning(result.problem, throttle_duration_sec=1.0)
+        if result.estimate is not None:
+            self.last_good = self.get_clock().now()
+            self._publish_estimate(result.estimate)
 
-    def _update(self, y: float) -> None:
-        flow = self.pending_flow if self.pending_flow is not None else self.last_flow
-        self.pending_flow = None
-        for f in self.filters.values():
-            if self.initialised and flow is not None:
-                f.propagate(flow)
-            f.correct(y, applied_flow=flow)
-        self.initialised = True
-        self.last_flow = flow
-        self.measurements += 1
-        self.last_good_ns = self.get_clock().now().nanoseconds
-        self._publish_estimate()
-
-    def _publish_estimate(self) -> None:
+    # -- outputs -------------------------------------------------------------------------
+    def _publish_estimate(self, estimate: StateEstimate) -> None:
         msg = JointState()
         msg.header.stamp = self.get_clock().now().to_msg()
-        names, values = [], []
-        for model, (level_name, disturbance_name) in ESTIMATE_FIELDS.items():
-            names += [level_name, disturbance_name]
-            values += [self.filters[model].level, self.filters[model].disturbance]
-        if self.last_flow is not None:
-            names.append(APPLIED_FLOW_FIELD)
-            values.append(self.last_flow)
-        msg.name, msg.position = names, values
+        fields = estimate.fields()
+        msg.name, msg.position = [n for n, _ in fields], [v for _, v in fields]
         self.pub_estimate.publish(msg)
-        active = self.filters[self.active_model]
-        self.pub_level.publish(Float64(data=active.level))
-        self.pub_disturbance.publish(Float64(data=active.disturbance))
+        self.pub_level.publish(Float64(data=estimate.level[self.active_model]))
+        self.pub_disturbance.publish(Float64(data=estimate.disturbance[self.active_model]))
 
     def estimate_age(self) -> float:
-        if self.last_good_ns is None:
+        if self.last_good is None:
             return math.inf
-        return (self.get_clock().now().nanoseconds - self.last_good_ns) / 1e9
+        return (self.get_clock().now() - self.last_good).nanoseconds / 1e9
 
     def _publish_diagnostics(self) -> None:
         age = self.estimate_age()
         stale = age > self.values["stale_after"]
-        if self.last_good_ns is None:
+        if self.last_good is None:
             level, message = DiagnosticStatus.WARN, "no measurement yet"
         elif stale:
             level, message = DiagnosticStatus.ERROR, f"estimate stale: no good measurement for {age:.1f} s"
@@ -215,14 +152,14 @@ class EstimatorNode(Node):
             level, message = DiagnosticStatus.WARN, self._last_problem
         else:
             level, message = DiagnosticStatus.OK, "ok"
-        active = self.filters[self.active_model]
+        p, estimate = self.pairing, self.pairing.estimate()
         status = diagnostic_status(
             self.get_fully_qualified_name(), "offset-free estimator", level, message,
-            {"active_design_model": self.active_model, "level_estimate_m": active.level,
-             "disturbance_estimate_m3s": active.disturbance, "estimate_age_s": age, "stale": stale,
-             "measurements": self.measurements, "rejected_measurements": self.rejected_measurements,
-             "rejected_inlet_flows": self.rejected_flows, "superseded_measurements": self.superseded_measurements,
-             "predicted_samples": self.predicted_samples,
+            {"active_design_model": self.active_model, "level_estimate_m": estimate.level[self.active_model],
+             "disturbance_estimate_m3s": estimate.disturbance[self.active_model], "estimate_age_s": age,
+             "stale": stale, "measurements": p.measurements, "rejected_measurements": p.rejected_measurements,
+             "rejected_inlet_flows": p.rejected_flows, "superseded_measurements": p.superseded_measurements,
+             "predicted_samples": p.predicted_samples,
              "inputs_connected": all(s.get_publisher_count() > 0 for s in self.inputs) and publishers_matched(self)},
         )
         self.pub_diagnostics.publish(diagnostic_array(self, status))

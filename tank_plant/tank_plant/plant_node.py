@@ -33,11 +33,14 @@ from std_srvs.srv import Trigger
 
 from tank_plant.params import package_config, read_parameter_files
 from tank_plant.process import PlantProcess, ValveSettings
-from tank_plant.ros_interface import (
-    DATA_QOS, DEFAULT_NAMESPACE, EVENT_QOS, ParameterSpec, Topics, accepted, check_choices, declare_parameters,
-    declare_tank_parameters, publishers_matched,
-    diagnostic_array, diagnostic_status, finite_float, rejected, run_node,
+from tank_plant.estimate import finite_float
+from tank_plant.ros.diagnostics import diagnostic_array, diagnostic_status
+from tank_plant.ros.graph import publishers_matched
+from tank_plant.ros.names import DATA_QOS, DEFAULT_NAMESPACE, Topics
+from tank_plant.ros.parameters import (
+    ParameterSpec, accepted, check_choices, declare_parameters, declare_tank_parameters, rejected,
 )
+from tank_plant.ros.runner import run_node
 
 CLOCK_MODES = ("realtime", "accelerated", "lockstep")
 NS_PER_S = 1_000_000_000
@@ -99,8 +102,8 @@ class PlantNode(Node):
         self.pub_level = self.create_publisher(Float64, Topics.LEVEL, DATA_QOS)
         self.pub_true_level = self.create_publisher(Float64, Topics.TRUE_LEVEL, DATA_QOS)
         self.pub_applied = self.create_publisher(Float64, Topics.APPLIED_FLOW, DATA_QOS)
-        self.pub_diagnostics = self.create_publisher(DiagnosticArray, Topics.DIAGNOSTICS, EVENT_QOS)
-        self.pub_clock = None if self.mode == "realtime" else self.create_publisher(ClockMsg, Topics.CLOCK, EVENT_QOS)
+        self.pub_diagnostics = self.create_publisher(DiagnosticArray, Topics.DIAGNOSTICS, DATA_QOS)
+        self.pub_clock = None if self.mode == "realtime" else self.create_publisher(ClockMsg, Topics.CLOCK, DATA_QOS)
         self.sub_command = self.create_subscription(Float64, Topics.INLET_FLOW, self._on_command, DATA_QOS)
 
         self.k = 0

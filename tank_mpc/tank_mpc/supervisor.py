@@ -1,0 +1,166 @@
+r"""The controller's policy each sample, without rclpy: the node and the offline loop
+run this same code.
+
+Per sample t, with the latest state estimate (its age [s]) and the reference profile:
+
+1. u_{-1}: the flow applied over the past sample as the estimate reports it; else the last
+   published input; else the steady-state flow of the estimated level.
+2. No estimate, or one older than ``estimate_timeout``: the **safe input**: move,
+   rate-limited, towards the open-loop flow that holds the reference, k_v*sqrt(r_0) - d_hat
+   (hold the input without a reference), from the last published input. Severity ERROR.
+3. No reference: hold u_{-1} (rate-limited, bounded). Severity WARN.
+4. Else solve the active controller of ``mode`` with its design model's estimate and the
+   preview r_k = r(t + k*T_s). The **fallback chain** when it fails: its own shifted previous
+   plan (base class), for at most N consecutive failures; then the other modes' controllers
+   (each with its own design model's estimate); then hold u_{-1}. Severity OK when the first solve succeeded, else WARN.
+
+A mode switch is bumpless: the new controller starts cold from the applied input under
+the same rate limit. References outside the level bounds are clipped into them (WARN).
+Every returned input is finite and within the input and rate bounds.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from tank_mpc.base import RecedingHorizonController
+from tank_mpc.controllers import make_controllers
+from tank_mpc.reference import ReferenceProfile
+from tank_mpc.settings import MPCSettings, MPCSolution, safe_input
+from tank_plant.estimate import StateEstimate
+from tank_plant.model import TankParameters, steady_state_flow
+from tank_plant.modes import MODES, design_model
+
+OK, WARN, ERROR = "ok", "warn", "error"
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The outcome of one sample: ``u`` [m^3/s] to apply, the ``u_prev`` it was bounded
+    against, the controller's ``solution`` (``status`` says which path), a ``severity``
+    (ok | warn | error), and what it was computed from: the design model's estimate
+    (NaN without one) and the reference r_0 (NaN without one)."""
+
+    u: float
+    u_prev: float
+    solution: MPCSolution
+    severity: str
+    level_estimate: float
+    disturbance_estimate: float
+    reference: float
+
+
+class ControllerSupervisor:
+    """See the module docstring. ``mode`` one of :data:`tank_plant.modes.MODES`."""
+
+    def __init__(self, params: TankParameters, settings: MPCSettings, mode: str = "nmpc",
+                 nmpc_solver: str = "sqp", estimate_timeout: float = math.inf) -> None:
+        design_model(mode)
+        self.params, self.settings, self.nmpc_solver = params, settings, nmpc_solver
+        self.controllers: dict[str, RecedingHorizonController] = make_controllers(params, settings, nmpc_solver)
+        self.mode = mode
+        self.estimate_timeout = estimate_timeout
+        self.reference: ReferenceProfile | None = None
+        self.last_flow: float | None = None
+        self.consecutive_failures = 0
+        self.fallbacks = 0
+        self.samples = 0
+
+    # -- configuration ----------------------------------------------------------------
+    def configure(self, settings: MPCSettings) -> None:
+        """New settings: both controllers rebuilt (ValueError/RuntimeError leaves all as it was)."""
+        settings.check_against(self.params)
+        if settings != self.settings:
+            controllers = make_controllers(self.params, settings, self.nmpc_solver)
+            self.settings, self.controllers = settings, controllers
+
+    def switch(self, mode: str) -> str:
+        """Switch to ``mode`` at the next sample; returns the event text ('' if no change)."""
+        design_model(mode)
+        if mode == self.mode:
+            return ""
+        old, self.mode = self.mode, mode
+        self.controllers[mode].reset()
+        self.consecutive_failures = 0
+        return f"switched {old} -> {mode}"
+
+    def set_reference(self, profile: ReferenceProfile) -> str:
+        """Use ``profile`` from now on, clipped into the level bounds; returns a warning
+        text if it had to be clipped, else ''."""
+        s = self.settings
+        if all(s.h_min <= v <= s.h_max for v in profile.levels):
+            self.reference = profile
+            return ""
+        self.reference = profile.clipped(s.h_min, s.h_max)
+        return f"reference received, clipped into the level bounds [{s.h_min}, {s.h_max}] m"
+
+    # -- the sample -------------------------------------------------------------------
+    def step(self, t: float, estimate: StateEstimate | None, age: float = 0.0) -> Decision:
+        """The input of the sample at time ``t`` [s] (see the module docstring); ``age`` [s]
+        of ``estimate``."""
+        model = design_model(self.mode)
+        u_prev = self._previous_input(estimate, model)
+        r = None if self.reference is None else self.reference.preview(t, self.settings.N, self.params.T_s)
+        if estimate is None or age > self.estimate_timeout:
+            if self.last_flow is not None:  # a stale estimate's applied flow is as old as it
+                u_prev = self.last_flow
+            why = "estimate stale" if estimate is not None else "no estimate"
+            solution, severity = self._safe_solution(u_prev, r, estimate, model, why), ERROR
+        elif r is None:
+            solution, severity = self._safe_solution(u_prev, None, estimate, model, "no reference: holding the input"), WARN
+        else:
+            solution = self._solve(estimate, u_prev, r)
+            severity = OK if solution.success else WARN
+        u = solution.u
+        if not math.isfinite(u):  # cannot happen (every path is bounded); never return it
+            u = safe_input(u_prev, u_prev, self.params, self.settings)
+        self.last_flow = u
+        self.samples += 1
+        return Decision(u, u_prev, solution, severity,
+                        estimate.level[model] if estimate is not None else math.nan,
+                        estimate.disturbance[model] if estimate is not None else math.nan,
+                        float(r[0]) if r is not None else math.nan)
+
+    def _previous_input(self, estimate: StateEstimate | None, model: str) -> float:
+        if estimate is not None and estimate.applied_flow is not None:
+            return estimate.applied_flow
+        if self.last_flow is not None:
+            return self.last_flow
+        level = estimate.level[model] if estimate is not None else self.params.h_L
+        return float(steady_state_flow(level, self.params))
+
+    def _solve(self, estimate: StateEstimate, u_prev: float, r: np.ndarray) -> MPCSolution:
+        def solve(mode: str) -> MPCSolution:
+            model = design_model(mode)
+            return self.controllers[mode].solve(estimate.level[model], u_prev, estimate.disturbance[model], r)
+
+        solution = solve(self.mode)
+        if solution.success:
+            self.consecutive_failures = 0
+            return solution
+        self.fallbacks += 1
+        self.consecutive_failures += 1
+        if solution.status.startswith("fallback: shifted") and self.consecutive_failures < self.settings.N:
+            return solution
+        for other_mode in (m for m in MODES if m != self.mode):  # each with its own design model's estimate
+            candidate = solve(other_mode)
+            if candidate.success:
+                return MPCSolution(u=candidate.u, success=False, status=f"fallback: {other_mode}",
+                                   solver_status=candidate.solver_status, iterations=candidate.iterations,
+                                   cost=candidate.cost, solve_time=solution.solve_time + candidate.solve_time,
+                                   levels=candidate.levels, inputs=candidate.inputs)
+        u = safe_input(u_prev, u_prev, self.params, self.settings)
+        return MPCSolution(u=u, success=False, status="fallback: hold previous input",
+                           solver_status=solution.solver_status, iterations=solution.iterations, cost=math.nan,
+                           solve_time=solution.solve_time, levels=solution.levels, inputs=solution.inputs)
+
+    def _safe_solution(self, u_prev: float, r: np.ndarray | None, estimate: StateEstimate | None, model: str,
+                       why: str) -> MPCSolution:
+        target = u_prev
+        if r is not None and estimate is not None:
+            target = float(steady_state_flow(max(float(r[0]), 0.0), self.params)) - estimate.disturbance[model]
+        u = safe_input(target, u_prev, self.params, self.settings)
+        return MPCSolution(u=u, success=False, status=f"safe input: {why}", solver_status="not solved", iterations=0,
+                           cost=math.nan, solve_time=0.0, levels=np.array([]), inputs=np.array([]))

@@ -1,0 +1,2 @@
+"""The ROS 2 side shared by the nodes (imports rclpy): names and QoS, parameters, diagnostics,
+the graph, the node runner. The algorithms stay in the pure modules."""

@@ -1,0 +1,112 @@
+"""Running nodes: one or several composed in one executor, until a signal or shutdown."""
+from __future__ import annotations
+
+import signal
+import sys
+import time
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import rclpy
+from rclpy.duration import Duration
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+
+
+#: On a signal, how long all publishers together wait for their acknowledgements [s].
+ACK_WAIT = 0.5
+
+
+def _wait_for_acks(nodes: list[Node]) -> None:
+    deadline = time.monotonic() + ACK_WAIT
+    for node in nodes:
+        for publisher in node.publishers:
+            left = deadline - time.monotonic()
+            if left <= 0.0:
+                return
+            publisher.wait_for_all_acked(Duration(seconds=left))
+
+
+def _drain(executor: SingleThreadedExecutor, handled: Callable[[], int]) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    start = idle_since = time.monotonic()
+    count = handled()
+    while time.monotonic() - idle_since < DRAIN_IDLE and time.monotonic() - start < DRAIN_LIMIT:
+        executor.spin_once(timeout_sec=DRAIN_IDLE / 4)
+        if handled() != count:
+            count, idle_since = handled(), time.monotonic()
+
+
+def run_node(factory: Callable[[], Node], args: list[str] | None = None,
+             drain: Callable[[Node], int] | None = None) -> int:
+    """Create the node and spin it until Ctrl-C, SIGTERM or shutdown (see :func:`run_nodes`)."""
+    return run_nodes([factory], args, drain)
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
+#: With ``drain``: after a signal, messages already received are handled until none
+#: has come for this long [s] (at most DRAIN_LIMIT s).
+DRAIN_IDLE = 0.2
+DRAIN_LIMIT = 3.0
+
+
+def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = None,
+              drain: Callable[[Node], int] | None = None) -> int:
+    """Create the nodes, compose them in one executor, spin until Ctrl-C, SIGTERM or shutdown.
+
+    Spins with a short timeout so that a signal always ends the loop. A signal does
+    not shut ROS down at once: every publisher first gets up to ``ACK_WAIT`` seconds
+    for its subscribers to acknowledge what it sent (so a recorder gets the last
+    samples), and with ``drain`` (the recorder: a count of the messages it has
+    handled) the messages already delivered are handled, until the count stops
+    growing. A node that cannot start (a bad parameter file, a missing security
+    enclave) prints why and the function returns 2."""
+    factories = list(factories)
+    try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except Exception as exc:  # noqa: BLE001 - e.g. an unreadable --params-file
+        print(f"[FATAL] cannot start: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
+        return 2
+    deferred: list[int] = []  # a signal while the nodes are built ends the run once they are
+
+    def defer(signum: int, frame: Any) -> None:
+        deferred.append(signum)
+
+    signal.signal(signal.SIGINT, defer)
+    signal.signal(signal.SIGTERM, defer)
+    nodes: list[Node] = []
+    code = 0
+    try:
+        for factory in factories:
+            nodes.append(factory())
+        executor = SingleThreadedExecutor()
+        for node in nodes:
+            executor.add_node(node)
+        signal.signal(signal.SIGINT, _interrupt)
+        signal.signal(signal.SIGTERM, _interrupt)
+        if deferred:
+            raise KeyboardInterrupt
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        if nodes and rclpy.ok():
+            _wait_for_acks(nodes)
+            if drain is not None:
+                _drain(executor, lambda: drain(nodes[0]))
+    except Exception as exc:  # noqa: BLE001 - report why a node could not start, then fail
+        if len(nodes) < len(factories):
+            print(f"[FATAL] cannot start: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
+            code = 2
+        else:
+            raise
+    finally:
+        for node in nodes:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code

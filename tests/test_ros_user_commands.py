@@ -1,0 +1,124 @@
+"""The README's `ros2 topic pub` commands, published exactly as ros2topic does it
+(tests/topic_pub.py: a separate process, a new node, the command line's QoS, wait for one
+matched subscription, publish, stay 0.1 s, exit), take effect on a running stack."""
+from __future__ import annotations
+
+import re
+import shlex
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+from diagnostic_msgs.msg import DiagnosticArray
+
+from ros_harness import REPO, NodeProcess, RosClient, start_node, start_stack, stop_all, wait_for
+from tank_plant.ros.names import DATA_QOS
+pytestmark = pytest.mark.ros
+
+NS = "/tank"
+REPEATS = 20
+
+
+def readme_commands() -> dict[str, list[str]]:
+    """The arguments after ``ros2 topic pub`` of each README command, by topic."""
+    text = (REPO / "README.md").read_text().replace("\\\n", " ")
+    commands = {}
+    for line in text.splitlines():
+        line = line.strip()
+        if line.startswith("ros2 topic pub "):
+            args = shlex.split(line, comments=True)[3:]
+            topic = next(a for a in args if a.startswith("/"))
+            commands[topic] = args
+    return commands
+
+
+def with_values(args: list[str], change) -> list[str]:
+    """The command with its VALUES (the last argument, YAML) changed by ``change(dict)``."""
+    values = yaml.safe_load(args[-1])
+    change(values)
+    return args[:-1] + [yaml.safe_dump(values, default_flow_style=True).strip()]
+
+
+class StatusWatch:
+    """The controller's and plant's /diagnostics values, in the test process."""
+
+    def __init__(self, client: RosClient) -> None:
+        self.controller: list[dict] = []
+        self.plant: list[dict] = []
+        client.node.create_subscription(DiagnosticArray, "/diagnostics", self._on, DATA_QOS)
+
+    def _on(self, msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            values = {kv.key: kv.value for kv in status.values} | {"message": status.message}
+            if status.name == f"{NS}/controller":
+                self.controller.append(values)
+            elif status.name == f"{NS}/plant":
+                self.plant.append(values)
+
+    def references(self) -> list[str]:
+        return [s["reference_levels_m"] for s in self.controller if "reference_levels_m" in s]
+
+
+def publish(args: list[str], env: dict, log: Path) -> None:
+    process = NodeProcess([sys.executable, str(REPO / "tests" / "topic_pub.py"), *args], env, log)
+    try:
+        assert process.wait(30) == 0, process.output()
+    finally:
+        process.stop()
+
+
+def test_readme_names_a_publish_command_for_every_commanded_topic():
+    commands = readme_commands()
+    assert set(commands) == {f"{NS}/setpoint", f"{NS}/reference_trajectory", f"{NS}/inlet_flow"}
+    for topic in ("setpoint", "reference_trajectory"):
+        assert "--once" in commands[f"{NS}/{topic}"]
+
+
+def test_readme_reference_commands_take_effect_every_time(ros_env, tmp_path, stop_at_teardown):
+    commands = readme_commands()
+    stop_at_teardown += start_stack(ros_env, tmp_path, NS, clock_mode="realtime")
+    client = RosClient(ros_env, "readme_probe")
+    try:
+        watch = StatusWatch(client)
+        client.spin_until(lambda: any("t_s" in s for s in watch.controller), 60, "the stack's first sample")
+        for i in range(REPEATS):
+            level = round(0.5 + 0.05 * i, 2)
+            args = with_values(commands[f"{NS}/setpoint"], lambda v: v.update(data=level))
+            publish(args, ros_env, tmp_path / f"pub_setpoint_{i}.log")
+            client.spin_until(lambda: str([level]) in watch.references(), 10, f"setpoint #{i} = {level} taking effect")
+        client.spin_until(lambda: float(watch.controller[-1].get("reference_m", "nan")) == level, 10,
+                          f"a sample solved for the last setpoint {level}")
+        points = yaml.safe_load(commands[f"{NS}/reference_trajectory"][-1])["points"]
+        publish(commands[f"{NS}/reference_trajectory"], ros_env, tmp_path / "pub_trajectory.log")
+        expected = str([float(p["positions"][0]) for p in points])
+        client.spin_until(lambda: expected in watch.references(), 10, "the README's trajectory taking effect")
+    finally:
+        client.close()
+    # each message once: the controller reports each reference exactly once
+    references = watch.references()
+    assert len(references) == len(set(references)) == REPEATS + 1 + 1  # + the scenario's own trajectory
+
+
+def test_readme_inlet_flow_command_drives_the_plant(ros_env, tmp_path, stop_at_teardown):
+    args = readme_commands()[f"{NS}/inlet_flow"]
+    flow = yaml.safe_load(args[-1])["data"]
+    plant = start_node("plant", "tank_plant.plant_node", ros_env, tmp_path, NS,
+                       params={"clock_mode": "realtime", "initial_flow": 0.0})
+    stop_at_teardown.append(plant)
+    client = RosClient(ros_env, "readme_probe")
+    try:
+        watch = StatusWatch(client)
+        client.spin_until(lambda: bool(watch.plant), 30, "the plant's first sample")
+        publisher = NodeProcess([sys.executable, str(REPO / "tests" / "topic_pub.py"), *args], ros_env,
+                                tmp_path / "pub_inlet_flow.log")
+        stop_at_teardown.append(publisher)
+        client.spin_until(lambda: any(float(s["inlet_flow_m3s"]) == flow for s in watch.plant), 15,
+                          f"the plant applying {flow} m^3/s")
+        start = len(watch.plant)
+        client.spin_until(lambda: len(watch.plant) >= start + 4, 15, "4 more plant samples")  # > command_timeout
+        assert all(float(s["inlet_flow_m3s"]) == flow and s["failsafe_active"] == "False" for s in watch.plant[start:])
+    finally:
+        client.close()
+    stop_all([publisher, plant])
+    assert re.search(r"waiting for the first command on /tank/inlet_flow", plant.output())
