@@ -339,6 +339,15 @@ def test_recorder_killed_bag_recovered(run_factory, tmp_path):
     values = _bag_values(bag, "/tank/true_level")
     assert values[:len(published)] == published, (len(values), len(published))
     assert sum(_bag_counts(bag).values()) == recovered
+    # the recovered MCAP, read as Foxglove reads it: the same samples, still stamped by sample (t_k)
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    with next(bag.glob("*.mcap")).open("rb") as f:
+        true_level = [(m.log_time, ros.data) for _, c, m, ros in
+                      make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(topics=["/tank/true_level"])]
+    assert [data for _, data in true_level] == values
+    assert [log for log, _ in true_level] == [k * 2_000_000_000 for k in range(len(values))]
     again = subprocess.run([sys.executable, "-m", "tank_bringup_scripts.report", str(run.bag)],
                            capture_output=True, text=True, timeout=120)
     assert again.returncode == 0 and f"using the copy recovered before: {bag}" in again.stdout, again.stdout

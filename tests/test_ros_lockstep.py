@@ -1,5 +1,5 @@
 """The run script in lockstep: it reproduces the offline closed loop, is repeatable, and
-records a complete bag (rosbags-readable, MCAP, sim-time stamps) that report.py turns
+records a complete bag (rosbags-readable, MCAP, stamped by sample) that report.py turns
 into the figure and the metrics table.
 
 Each mode runs twice, each run in its own ROS domain (4 runs, ~10 s each); the first
@@ -173,10 +173,14 @@ def test_bag_counts_types_and_stamps(runs, mode):
     assert sorted(set(clock)) == [k * 2_000_000_000 for k in range(SAMPLES)]
     assert clock == sorted(clock)
     assert counts["/clock"] == len(clock) >= SAMPLES
-    # stamped with the recorder's sim time at receipt: in order, on the 2 s sample grid, inside the run
-    for topic in ("/tank/true_level", "/tank/inlet_flow", "/tank/state_estimate"):
-        times = [s for s, _ in bag_values(bag, topic)]
-        assert times == sorted(times) and all(s % 2_000_000_000 == 0 for s in times), topic
+    # stamped by sample, in both runs: the k-th message of every per-sample topic at t_k = k*T_s exactly
+    for run in runs[mode]:
+        with Reader(run["bag"]) as reader:
+            times = {resolve(NS, name): [] for name in PER_SAMPLE}
+            for connection, stamp, _ in reader.messages([c for c in reader.connections if c.topic in times]):
+                times[connection.topic].append(stamp)
+        for topic, stamps in times.items():
+            assert stamps == [k * 2_000_000_000 for k in range(SAMPLES)], (run["bag"], topic)
 
 
 @pytest.mark.parametrize("mode", MODES)

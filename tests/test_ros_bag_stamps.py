@@ -1,0 +1,125 @@
+"""Bags stamped by sample, read as Foxglove reads them (``mcap`` + ``mcap-ros2-support``, not
+rosbags): in lockstep the k-th message of every per-sample topic is logged at t_k = k*T_s
+exactly; on wall time each message is logged at its publish time (its DDS source timestamp,
+as an independent subscriber sees it), t_k plus the loop's latency."""
+from __future__ import annotations
+
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import pytest
+import yaml
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from ros_harness import NodeProcess
+from tank_plant.model import load_tank_parameters
+
+pytestmark = pytest.mark.ros
+
+NS = "/tank"
+#: Published once per sample: plant (3), estimator (3), controller (2); plus one /diagnostics
+#: status per sample of the plant and of the controller.
+PER_SAMPLE = ("level", "true_level", "applied_inlet_flow", "state_estimate", "level_estimate",
+              "disturbance_estimate", "inlet_flow", "predicted_level")
+
+
+def run(env: dict, tmp_path: Path, clock: str, duration: float, extra: list[str] = ()) -> Path:
+    bag = tmp_path / "bag"
+    argv = [sys.executable, "-m", "tank_bringup_scripts.run", "--mode", "nmpc", "--clock", clock,
+            "--duration", str(duration), "--bag", str(bag), "--domain-id", env["ROS_DOMAIN_ID"], "--quiet", *extra]
+    process = NodeProcess(argv, env, tmp_path / "run.log")
+    try:
+        code = process.wait(120)
+    finally:
+        process.stop()
+    assert code == 0 and "run finished" in process.output(), process.output()[-3000:]
+    return bag
+
+
+def read_mcap(bag: Path) -> dict[str, list[tuple[int, int, object]]]:
+    """topic -> [(log time, publish time, decoded message)] in log-time order; /diagnostics split
+    into ``diagnostics:<status name>`` for each status it carries."""
+    out: dict[str, list] = defaultdict(list)
+    (path,) = bag.glob("*.mcap")
+    with path.open("rb") as f:
+        for _, channel, message, ros in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            if channel.topic == "/diagnostics":
+                for status in ros.status:
+                    values = {kv.key: kv.value for kv in status.values}
+                    out[f"diagnostics:{status.name}"].append((message.log_time, message.publish_time, values))
+            else:
+                out[channel.topic].append((message.log_time, message.publish_time, ros))
+    return out
+
+
+def test_lockstep_bag_logs_every_sample_at_t_k(ros_env, tmp_path):
+    T_s = load_tank_parameters().T_s
+    T_ns = round(T_s * 1e9)
+    samples = 30
+    wall_start = time.time_ns()
+    bag = run(ros_env, tmp_path, "lockstep", samples * T_s)
+    wall_end = time.time_ns()
+    topics = read_mcap(bag)
+    grid = [k * T_ns for k in range(samples)]
+    checked = 0
+    for name in PER_SAMPLE:
+        logged = [log for log, _, _ in topics[f"{NS}/{name}"]]
+        assert logged == grid, f"{name}: k-th log time != k*T_s at samples " \
+                               f"{[k for k, (a, b) in enumerate(zip(logged, grid)) if a != b]} (of {len(logged)})"
+        checked += len(logged)
+    plant = topics[f"diagnostics:{NS}/plant"]
+    controller = [s for s in topics[f"diagnostics:{NS}/controller"] if "t_s" in s[2]]
+    for who, statuses, key in (("plant", plant, "sim_time_s"), ("controller", controller, "t_s")):
+        assert [log for log, _, _ in statuses] == grid, who
+        assert [round(float(values[key]) * 1e9) for _, _, values in statuses] == grid, who
+        checked += len(statuses)
+    clock = topics["/clock"]
+    assert all(log == msg.clock.sec * 10**9 + msg.clock.nanosec for log, _, msg in clock)
+    # publish_time: the publisher's wall clock (DDS source timestamp), inside the run
+    everything = [m for messages in topics.values() for m in messages]
+    assert all(wall_start <= publish <= wall_end for _, publish, _ in everything)
+    print(f"lockstep: {checked} per-sample messages and statuses at t_k exactly ({samples} samples)")
+
+
+def test_realtime_bag_logs_each_message_at_its_publish_time(ros_env, tmp_path):
+    """Wall time: log time = publish time = the DDS source timestamp that a subscriber of our own
+    sees; each sample's inlet_flow is logged after the plant's sample t_k (the publish time of its
+    applied_inlet_flow), within the loop's latency (at most estimate_wait + a solve)."""
+    from std_msgs.msg import Float64
+
+    from test_reliability_support import Probe
+    from tank_plant.ros_interface import DATA_QOS
+
+    T_s = 0.5
+    params = tmp_path / "fast.yaml"
+    params.write_text(yaml.safe_dump({"/**": {"ros__parameters": {"sample_time": T_s}}}))
+    probe = Probe(ros_env, name="stamp_probe")
+    seen: dict[int, float] = {}  # source timestamp -> value of each inlet_flow the probe received
+    probe.node.create_subscription(Float64, f"{NS}/inlet_flow",
+                                   lambda msg, info: seen.__setitem__(info["source_timestamp"], msg.data), DATA_QOS)
+    try:
+        bag = run(ros_env, tmp_path, "realtime", 6.0, ["--params-file", str(params)])
+    finally:
+        probe.close()
+    topics = read_mcap(bag)
+    for messages in topics.values():
+        assert all(log == publish for log, publish, _ in messages)
+    flows = topics[f"{NS}/inlet_flow"]
+    heard = [(log, msg.data) for log, _, msg in flows if log >= min(seen)]
+    assert len(heard) >= 4 and all(seen.get(log) == data for log, data in heard), (heard, sorted(seen.items()))
+    t_k = [log for log, _, _ in topics[f"{NS}/applied_inlet_flow"]]
+    latency_bound = 0.5 + 0.25  # estimate_wait [s] + a solve
+    delays, samples = [], set()
+    for log, _, _ in flows:
+        if log > t_k[-1] + T_s:
+            continue  # after the plant's last sample (the plant has stopped)
+        k = max((i for i, t in enumerate(t_k) if t <= log), default=None)
+        assert k is not None and k not in samples, f"inlet_flow at {log} before any sample or twice in sample {k}"
+        samples.add(k)
+        delays.append((log - t_k[k]) / 1e9)
+    assert len(delays) >= 4 and all(0.0 <= d <= latency_bound for d in delays), delays
+    print(f"realtime: {len(heard)} inlet_flow log times equal to the source timestamps a probe saw; "
+          f"inlet_flow - t_k over {len(delays)} samples: {min(delays) * 1e3:.1f} .. {max(delays) * 1e3:.1f} ms")
