@@ -4,6 +4,7 @@ exactly; on wall time each message is logged at its publish time (its DDS source
 as an independent subscriber sees it), t_k plus the loop's latency."""
 from __future__ import annotations
 
+import signal
 import sys
 import time
 from collections import defaultdict
@@ -14,7 +15,7 @@ import yaml
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
-from ros_harness import NodeProcess
+from ros_harness import NodeProcess, wait_for
 from tank_plant.model import load_tank_parameters
 
 pytestmark = pytest.mark.ros
@@ -64,18 +65,17 @@ def test_lockstep_bag_logs_every_sample_at_t_k(ros_env, tmp_path):
     wall_end = time.time_ns()
     topics = read_mcap(bag)
     grid = [k * T_ns for k in range(samples)]
-    checked = 0
-    for name in PER_SAMPLE:
-        logged = [log for log, _, _ in topics[f"{NS}/{name}"]]
-        assert logged == grid, f"{name}: k-th log time != k*T_s at samples " \
-                               f"{[k for k, (a, b) in enumerate(zip(logged, grid)) if a != b]} (of {len(logged)})"
-        checked += len(logged)
-    plant = topics[f"diagnostics:{NS}/plant"]
-    controller = [s for s in topics[f"diagnostics:{NS}/controller"] if "t_s" in s[2]]
-    for who, statuses, key in (("plant", plant, "sim_time_s"), ("controller", controller, "t_s")):
-        assert [log for log, _, _ in statuses] == grid, who
-        assert [round(float(values[key]) * 1e9) for _, _, values in statuses] == grid, who
-        checked += len(statuses)
+    per_sample = {name: topics[f"{NS}/{name}"] for name in PER_SAMPLE}
+    per_sample["/diagnostics (plant)"] = topics[f"diagnostics:{NS}/plant"]
+    per_sample["/diagnostics (controller)"] = [s for s in topics[f"diagnostics:{NS}/controller"] if "t_s" in s[2]]
+    wrong = {name: [k for k, (log, _, _) in enumerate(messages) if k >= samples or log != grid[k]]
+             for name, messages in per_sample.items()}
+    assert {name: len(messages) for name, messages in per_sample.items()} == dict.fromkeys(per_sample, samples)
+    assert not any(wrong.values()), f"samples whose k-th log time != k*T_s: {wrong}"
+    # the statuses say which sample they are: the same t_k
+    for name, key in (("/diagnostics (plant)", "sim_time_s"), ("/diagnostics (controller)", "t_s")):
+        assert [round(float(values[key]) * 1e9) for _, _, values in per_sample[name]] == grid, name
+    checked = sum(len(messages) for messages in per_sample.values())
     clock = topics["/clock"]
     assert all(log == msg.clock.sec * 10**9 + msg.clock.nanosec for log, _, msg in clock)
     # publish_time: the publisher's wall clock (DDS source timestamp), inside the run
@@ -100,10 +100,21 @@ def test_realtime_bag_logs_each_message_at_its_publish_time(ros_env, tmp_path):
     seen: dict[int, float] = {}  # source timestamp -> value of each inlet_flow the probe received
     probe.node.create_subscription(Float64, f"{NS}/inlet_flow",
                                    lambda msg, info: seen.__setitem__(info["source_timestamp"], msg.data), DATA_QOS)
-    try:
-        bag = run(ros_env, tmp_path, "realtime", 6.0, ["--params-file", str(params)])
+    bag = tmp_path / "bag"
+    process = NodeProcess([sys.executable, "-m", "tank_bringup_scripts.run", "--mode", "nmpc", "--clock", "realtime",
+                           "--duration", "600", "--params-file", str(params), "--bag", str(bag),
+                           "--domain-id", ros_env["ROS_DOMAIN_ID"]], ros_env, tmp_path / "run.log", capture=True)
+    try:  # progress lines once the recorder is ready; 6 commands later Ctrl-C: the recorder finalizes the bag
+        wait_for(lambda: any(line.startswith("  t = ") for line in process.lines) or not process.alive(), 90,
+                 "the run script's first progress line")
+        first = len(seen)
+        wait_for(lambda: len(seen) >= first + 6 or not process.alive(), 30, "6 inlet_flow commands")
+        process.signal(signal.SIGINT)
+        code = process.wait(20)
     finally:
+        process.stop()
         probe.close()
+    assert code == 130 and (bag / "metadata.yaml").is_file(), process.output()[-3000:]
     topics = read_mcap(bag)
     for messages in topics.values():
         assert all(log == publish for log, publish, _ in messages)
@@ -114,10 +125,10 @@ def test_realtime_bag_logs_each_message_at_its_publish_time(ros_env, tmp_path):
     latency_bound = 0.5 + 0.25  # estimate_wait [s] + a solve
     delays, samples = [], set()
     for log, _, _ in flows:
-        if log > t_k[-1] + T_s:
-            continue  # after the plant's last sample (the plant has stopped)
-        k = max((i for i, t in enumerate(t_k) if t <= log), default=None)
-        assert k is not None and k not in samples, f"inlet_flow at {log} before any sample or twice in sample {k}"
+        if not t_k[0] <= log <= t_k[-1] + T_s:
+            continue  # before the recorder's first plant sample or after the plant's last one
+        k = max(i for i, t in enumerate(t_k) if t <= log)
+        assert k not in samples, f"two inlet_flow commands in sample {k}"
         samples.add(k)
         delays.append((log - t_k[k]) / 1e9)
     assert len(delays) >= 4 and all(0.0 <= d <= latency_bound for d in delays), delays
