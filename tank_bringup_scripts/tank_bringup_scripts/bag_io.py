@@ -10,8 +10,10 @@ A message is logged at
 
 the value c_j [ns of sim time] of the latest /clock message whose source timestamp s_j is
 not later than s (0 before the first /clock): in lockstep exactly t_k for every message
-published between /clock = t_k and /clock = t_{k+1}; accelerated, the sim time at publish
-to within one ``clock_step``. On wall time (realtime, no /clock) log_time = s: t_k plus the
+published between /clock = t_k and /clock = t_{k+1}, that is for every message of sample k
+as long as each node publishes the message that the loop waits for (the estimator's
+``state_estimate``, the controller's ``inlet_flow``) after its other messages of the sample;
+accelerated, the sim time at publish to within one ``clock_step``. On wall time (realtime, no /clock) log_time = s: t_k plus the
 loop's latency. The MCAP ``publish_time`` of every message is s.
 
 **Writing** (:class:`BagWriter`) with the public API of Foxglove's ``mcap`` writer: profile

@@ -7,8 +7,10 @@ rclpy: ``source_timestamp``, the publisher's wall clock at publish).
 
 Stamps by sample: each message is logged at the sim time of the sample it belongs to
 (:class:`tank_bringup_scripts.bag_io.SampleClock`: the value of the latest /clock
-published before it; exactly t_k in lockstep), on wall time (``use_sim_time`` false) at its
-publish time; its MCAP publish time is the source timestamp. On sim time a message waits in
+published before it; exactly t_k in lockstep, where the plant publishes /clock = t_{k+1}
+only after the sample's command, provided each node publishes the message that the loop
+waits for last), on wall time (``use_sim_time`` false) at its publish time; its MCAP
+publish time is the source timestamp. On sim time a message waits in
 memory until a /clock published after it has arrived (the plant repeats /clock every 50 ms
 while it waits), at most ``CLOCK_WAIT`` wall seconds, so a /clock that the executor happens
 to take after the messages of its sample still stamps them.
