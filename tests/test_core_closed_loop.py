@@ -58,7 +58,6 @@ def test_paper_scenario_definition(config):
     s = paper_scenario()
     assert s.initial_level == 0.4 and s.duration == 400.0 and s.samples(params) == 200
     assert s.reference.times == [0.0, 50.0, 300.0] and s.reference.levels == [0.4, 1.6, 0.4]
-    assert s.flow0(params) == pytest.approx(params.q_L, rel=1e-15)
     assert s.disturbance == 0.0 and s.noise_std == 0.0
 
 
@@ -99,7 +98,6 @@ def test_paper_acts_nine_samples_ahead_of_the_step_up(paper, mode):
     u = r.inlet_flow
     assert np.all(np.abs(u[:K_FIRST_UP] - r.initial_flow) <= 1e-12), u[:K_FIRST_UP] - r.initial_flow
     assert abs(u[K_FIRST_UP] - u[K_FIRST_UP - 1]) > 1e-4
-    assert K_FIRST_UP * 2.0 == 50.0 - 18.0
 
 
 @pytest.mark.parametrize('mode', MODES)

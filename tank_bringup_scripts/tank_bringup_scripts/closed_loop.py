@@ -1,9 +1,15 @@
 """The offline closed loop: plant, estimator and controller sample by sample, no ROS.
 
-At each sample k (t = k*T_s): measure y(t); correct the filter of the
-controller's design model with y(t); solve the MPC with (h_hat, d_hat), the
-previous input and the reference preview r(t + j*T_s); apply u(t) to the plant
-from t to t + T_s; propagate the filter with u(t).
+The very policies the nodes run, in the order the lockstep protocol runs them. At each
+sample k (t_k = k*T_s):
+
+1. the plant (:class:`PlantProcess`: tank and valve) reports the flow applied over
+   [t_{k-1}, t_k) and the measured level y_k;
+2. the estimator's :class:`SamplePairing` propagates both filters with that flow and
+   corrects them with y_k (the first measurement starts them);
+3. the :class:`ControllerSupervisor` solves the active mode's controller with its design
+   model's estimate (fallbacks and safe input included) and the reference preview;
+4. the valve applies the input from t_k.
 """
 from __future__ import annotations
 
@@ -16,26 +22,15 @@ import numpy as np
 
 from tank_bringup_scripts.scenario import Scenario
 from tank_estimator.filters import EstimatorTuning, make_filter
-from tank_mpc.base import RecedingHorizonController
-from tank_mpc.lmpc import LMPC
-from tank_mpc.nmpc import NMPC
+from tank_estimator.pairing import SamplePairing
 from tank_mpc.settings import MPCSettings
+from tank_mpc.supervisor import ControllerSupervisor
 from tank_plant.model import TankParameters
-from tank_plant.simulator import TankSimulator
+from tank_plant.modes import DESIGN_MODELS, MODES
+from tank_plant.process import PlantProcess, ValveSettings, load_valve_settings
 
-MODES = ("nmpc", "lmpc")
-#: The design model of each controller, and so which filter it uses.
-DESIGN_MODEL = {"nmpc": "nonlinear", "lmpc": "linear"}
 CSV_COLUMNS = ("t_s", "reference_m", "level_m", "level_estimate_m", "disturbance_estimate_m3s",
                "inlet_flow_m3s", "solve_time_s")
-
-
-def make_controller(mode: str, params: TankParameters, settings: MPCSettings, nmpc_solver: str = "sqp") -> RecedingHorizonController:
-    if mode == "nmpc":
-        return NMPC(params, settings, solver=nmpc_solver)
-    if mode == "lmpc":
-        return LMPC(params, settings)
-    raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
 
 
 @dataclass
@@ -84,29 +79,32 @@ def run_closed_loop(
     settings: MPCSettings,
     tuning: EstimatorTuning,
     nmpc_solver: str = "sqp",
+    valve: ValveSettings | None = None,
 ) -> ClosedLoopResult:
-    """Run ``scenario`` with the controller ``mode`` ("nmpc" or "lmpc")."""
-    controller = make_controller(mode, params, settings, nmpc_solver)
-    estimator = make_filter(DESIGN_MODEL[mode], params, tuning)
-    plant = TankSimulator(params, scenario.initial_level, disturbance=scenario.disturbance_at,
-                          noise_std=scenario.noise_std, seed=scenario.seed)
+    """Run ``scenario`` with the controller ``mode`` (one of :data:`tank_plant.modes.MODES`);
+    ``valve`` defaults to the plant's config/plant.yaml, its initial flow to the scenario's."""
+    valve = load_valve_settings() if valve is None else valve
+    valve = ValveSettings(scenario.initial_flow, valve.command_timeout, valve.failsafe_flow)
+    plant = PlantProcess(params, scenario.initial_level, valve, disturbance=scenario.disturbance_at,
+                         noise_std=scenario.noise_std, seed=scenario.seed)
+    pairing = SamplePairing(params, {m: make_filter(m, params, tuning) for m in DESIGN_MODELS})
+    supervisor = ControllerSupervisor(params, settings, mode, nmpc_solver)
+    supervisor.set_reference(scenario.reference)
     n = scenario.samples(params)
     rows = {name: np.empty(n) for name in ("t", "r", "h", "h_hat", "d_hat", "u", "solve")}
     success, status = np.empty(n, dtype=bool), []
-    u_prev = scenario.flow0(params)
+    initial_flow = plant.flow
     for k in range(n):
         t = k * params.T_s
-        y = plant.measure()
-        estimator.correct(y, applied_flow=u_prev)
-        solution = controller.solve(estimator.level, u_prev, estimator.disturbance,
-                                    scenario.reference.preview(t, settings.N, params.T_s))
-        rows["t"][k], rows["r"][k], rows["h"][k] = t, scenario.reference.value(t), plant.h
-        rows["h_hat"][k], rows["d_hat"][k] = estimator.level, estimator.disturbance
-        rows["u"][k], rows["solve"][k] = solution.u, solution.solve_time
-        success[k] = solution.success
-        status.append(solution.status)
-        plant.step(solution.u, params.T_s)
-        estimator.propagate(solution.u)
-        u_prev = solution.u
+        sample = plant.sample(t)
+        pairing.applied_flow(sample.applied_flow)
+        estimate = pairing.level(sample.measured_level).estimate
+        decision = supervisor.step(t, estimate)
+        plant.command(decision.u, t)
+        rows["t"][k], rows["r"][k], rows["h"][k] = t, scenario.reference.value(t), sample.true_level
+        rows["h_hat"][k], rows["d_hat"][k] = decision.level_estimate, decision.disturbance_estimate
+        rows["u"][k], rows["solve"][k] = decision.u, decision.solution.solve_time
+        success[k] = decision.solution.success
+        status.append(decision.solution.status)
     return ClosedLoopResult(mode, rows["t"], rows["r"], rows["h"], rows["h_hat"], rows["d_hat"], rows["u"],
-                            rows["solve"], success, status, initial_flow=scenario.flow0(params))
+                            rows["solve"], success, status, initial_flow=initial_flow)

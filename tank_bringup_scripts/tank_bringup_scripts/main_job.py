@@ -16,7 +16,8 @@ import numpy as np
 
 from tank_bringup_scripts import report, run
 from tank_bringup_scripts.cli import add_configuration_arguments, load_configuration
-from tank_bringup_scripts.closed_loop import MODES, ClosedLoopResult, run_closed_loop
+from tank_bringup_scripts.closed_loop import ClosedLoopResult, run_closed_loop
+from tank_plant.modes import MODES
 
 
 def without_option(argv: list[str], option: str) -> list[str]:

@@ -27,7 +27,7 @@ from pathlib import Path
 import yaml
 
 from tank_bringup_scripts.cli import add_configuration_arguments, configuration_files, parse_configuration
-from tank_bringup_scripts.closed_loop import MODES
+from tank_plant.modes import MODES
 
 CLOCK_MODES = ("lockstep", "realtime", "accelerated")
 #: Wall seconds from the stop request until every child is gone (SIGKILL for the rest); the last

@@ -9,7 +9,6 @@ from typing import Any
 
 from tank_mpc.reference import ReferenceProfile
 from tank_plant.model import TankParameters
-from tank_plant.process import resting_flow
 from tank_plant.params import load_config, require
 
 
@@ -17,7 +16,7 @@ from tank_plant.params import load_config, require
 class Scenario:
     """``initial_level`` [m]; ``reference``; ``duration`` [s]; a step of the unmeasured
     inlet-flow ``disturbance`` [m^3/s] at ``disturbance_start`` [s]; measurement
-    ``noise_std`` [m] with ``seed``; ``initial_flow`` [m^3/s] (default: steady state)."""
+    ``noise_std`` [m] with ``seed``; ``initial_flow`` [m^3/s] (default: the valve's resting flow, :func:`tank_plant.process.resting_flow`)."""
 
     initial_level: float
     reference: ReferenceProfile
@@ -42,13 +41,6 @@ class Scenario:
 
     def samples(self, params: TankParameters) -> int:
         return int(round(self.duration / params.T_s))
-
-    def flow0(self, params: TankParameters) -> float:
-        """The valve's flow before the first sample: ``initial_flow``, else the one that
-        holds the initial level at rest with the disturbance at t = 0."""
-        if self.initial_flow is not None:
-            return self.initial_flow
-        return resting_flow(self.initial_level, self.disturbance_at(0.0), params)
 
     def with_overrides(self, **changes: Any) -> "Scenario":
         return replace(self, **{k: v for k, v in changes.items() if v is not None})

@@ -10,7 +10,8 @@ import argparse
 import sys
 
 from tank_bringup_scripts.cli import add_configuration_arguments, parse_configuration
-from tank_bringup_scripts.closed_loop import MODES, run_closed_loop
+from tank_bringup_scripts.closed_loop import run_closed_loop
+from tank_plant.modes import MODES
 from tank_bringup_scripts.metrics import compute_metrics, metrics_table
 from tank_bringup_scripts.plotting import plot_results
 from tank_mpc.nmpc import SOLVERS

@@ -89,10 +89,7 @@ class PlantNode(Node):
         self.mode = values["clock_mode"]
         self.T_s_ns = int(round(self.params.T_s * NS_PER_S))
         self._disturbance = (values["disturbance"], values["disturbance_start"])
-        valve = ValveSettings(
-            initial_flow=None if values["initial_flow"] < 0.0 else values["initial_flow"],
-            command_timeout=values["command_timeout"], failsafe_flow=values["failsafe_flow"],
-        )
+        valve = ValveSettings.from_mapping(values, source="plant parameters")
         self.process = PlantProcess(self.params, values["initial_level"], valve, disturbance=self._disturbance_at,
                                     noise_std=values["noise_std"], seed=values["seed"])
         self.stop_ns = int(round(values["stop_time"] * NS_PER_S))

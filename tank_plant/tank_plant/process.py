@@ -13,7 +13,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from collections.abc import Mapping
+from typing import Any
+
 from tank_plant.model import TankParameters, steady_state_flow
+from tank_plant.params import load_config, require
 from tank_plant.simulator import Disturbance, TankSimulator
 
 
@@ -33,6 +37,14 @@ class ValveSettings:
     command_timeout: float
     failsafe_flow: float
 
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any], source: str = "parameters") -> "ValveSettings":
+        """From the plant's parameters (``initial_flow`` < 0: None)."""
+        initial = require(values, "initial_flow", float, source)
+        return cls(initial_flow=None if initial < 0.0 else initial,
+                   command_timeout=require(values, "command_timeout", float, source),
+                   failsafe_flow=require(values, "failsafe_flow", float, source))
+
     def check(self, params: TankParameters) -> None:
         if not math.isfinite(self.command_timeout) or self.command_timeout <= 0.0:
             raise ValueError(f"command_timeout must be > 0 s, got {self.command_timeout}")
@@ -40,6 +52,11 @@ class ValveSettings:
             raise ValueError(f"failsafe_flow must lie in [{params.q_min}, {params.q_max}] m^3/s, got {self.failsafe_flow}")
         if self.initial_flow is not None and not params.q_min <= self.initial_flow <= params.q_max:
             raise ValueError(f"initial_flow must lie in [{params.q_min}, {params.q_max}] m^3/s, got {self.initial_flow}")
+
+
+def load_valve_settings(*paths) -> ValveSettings:
+    """The valve settings of the plant's parameter files (default: config/plant.yaml)."""
+    return load_config(ValveSettings.from_mapping, "tank_plant", "plant.yaml", paths)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,51 @@
+"""The ROS graph computes what the offline loop computes, also when the solver fails:
+with ``nmpc.max_iterations: 1`` in a parameter file given to both ``simulate`` and
+``run --clock lockstep``, every sample's flow agrees (the fallback chain and the safe
+input are the same ControllerSupervisor in both)."""
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+import yaml
+
+from ros_harness import NodeProcess, next_domain_id, ros_environment
+from tank_bringup_scripts.closed_loop import ClosedLoopResult
+
+pytestmark = pytest.mark.ros
+
+DURATION = 120.0  # s: the step up at 50 s, where one SQP iteration is not enough
+
+
+@pytest.mark.parametrize("mode", ["nmpc"])
+def test_failing_solver_same_flows_offline_and_through_the_graph(tmp_path, mode):
+    params_file = tmp_path / "failing.yaml"
+    params_file.write_text(yaml.safe_dump({"/**": {"ros__parameters": {"nmpc": {"max_iterations": 1}}}}))
+    common = ["--mode", mode, "--params-file", str(params_file), "--duration", str(DURATION)]
+    env = ros_environment(next_domain_id())
+    offline_csv, ros_csv = tmp_path / "offline.csv", tmp_path / "ros.csv"
+    simulate = NodeProcess([sys.executable, "-m", "tank_bringup_scripts.simulate", *common, "--csv", str(offline_csv)],
+                           env, tmp_path / "simulate.log")
+    run = NodeProcess([sys.executable, "-m", "tank_bringup_scripts.run", *common, "--clock", "lockstep", "--quiet",
+                       "--bag", str(tmp_path / "bag"), "--csv", str(ros_csv), "--domain-id", env["ROS_DOMAIN_ID"]],
+                      env, tmp_path / "run.log")
+    try:
+        assert simulate.wait(120) == 0, simulate.output()[-3000:]
+        assert run.wait(180) == 0, run.output()[-3000:]
+    finally:
+        simulate.stop()
+        run.stop()
+    offline, ros = ClosedLoopResult.read_csv(offline_csv), ClosedLoopResult.read_csv(ros_csv)
+    assert len(ros.t) == len(offline.t) == int(DURATION / 2.0)
+    statuses = [s["status"] for s in _statuses(tmp_path / "bag")]
+    assert any(s.startswith("fallback") for s in statuses), "the solver never failed: the test tests nothing"
+    difference = np.max(np.abs(ros.inlet_flow - offline.inlet_flow))
+    print(f"largest flow difference {difference:.3e} m^3/s; {sum(s != 'optimal' for s in statuses)} fallback samples")
+    assert difference <= 1e-9
+
+
+def _statuses(bag):
+    from tank_bringup_scripts.bag_io import statuses
+
+    return [s for s in statuses(bag, "/tank/controller") if "t_s" in s]
