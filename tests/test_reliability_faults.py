@@ -107,7 +107,7 @@ def test_controller_killed_plant_goes_failsafe(stack_factory):
     plant = [s for s in stack.probe.statuses("/tank/plant") if s["failsafe_active"] == "True"]
     assert plant and plant[-1]["level"] == WARN and plant[-1]["message"] == "fail-safe flow: no command", plant[-1:]
     assert stack.processes["plant"].alive() and stack.processes["estimator"].alive()
-    assert_flows_safe(commands, initial=Q_0)
+    assert_flows_safe(commands, initial=applied[0])  # the valve's resting flow with the disturbance
 
 
 def test_solver_failure_falls_back(stack_factory):

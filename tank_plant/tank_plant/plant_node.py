@@ -27,6 +27,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.time import Time
 from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
@@ -43,7 +44,6 @@ from tank_plant.ros.parameters import (
 from tank_plant.ros.runner import run_node
 
 CLOCK_MODES = ("realtime", "accelerated", "lockstep")
-NS_PER_S = 1_000_000_000
 #: While waiting for a command in lockstep, /clock is published again this often
 #: (wall seconds): the clock subscriptions of rclpy are best-effort.
 CLOCK_REPEAT = 0.05
@@ -87,12 +87,12 @@ class PlantNode(Node):
         if values["initial_level"] > self.params.h_max:
             raise ValueError(f"parameter 'initial_level' must be <= tank.height ({self.params.h_max}), got {values['initial_level']}")
         self.mode = values["clock_mode"]
-        self.T_s_ns = int(round(self.params.T_s * NS_PER_S))
+        self.sample_period = Duration(seconds=self.params.T_s)
         self._disturbance = (values["disturbance"], values["disturbance_start"])
         valve = ValveSettings.from_mapping(values, source="plant parameters")
         self.process = PlantProcess(self.params, values["initial_level"], valve, disturbance=self._disturbance_at,
                                     noise_std=values["noise_std"], seed=values["seed"])
-        self.stop_ns = int(round(values["stop_time"] * NS_PER_S))
+        self.stop_time = Time(seconds=values["stop_time"]) if values["stop_time"] > 0.0 else None
         self.step_timeout = values["lockstep.step_timeout"]
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
@@ -104,9 +104,8 @@ class PlantNode(Node):
         self.sub_command = self.create_subscription(Float64, Topics.INLET_FLOW, self._on_command, DATA_QOS)
 
         self.k = 0
-        self.t_ns = 0
+        self.sim_time = Time()  # of the current sample (sim-time modes), also in real time: k*T_s
         self.finished = False
-        self._warn_at = 0.0
         self._last_warning = ""
         self._failsafe_logged = False
         steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -122,7 +121,7 @@ class PlantNode(Node):
             self.wait_for_subscribers = [n for n in values["lockstep.wait_for_subscribers"] if n]
             self.create_service(Trigger, "~/start", self._on_start)
             if self.mode == "accelerated":
-                self.clock_step_ns = int(round(values["clock_step"] * NS_PER_S))
+                self.clock_step = Duration(seconds=values["clock_step"])
                 self.create_timer(values["clock_step"] / values["real_time_factor"], self._on_accelerated_tick,
                                   clock=steady)
             self.create_timer(WATCHDOG_PERIOD, self._on_lockstep_watchdog, clock=steady)
@@ -160,10 +159,13 @@ class PlantNode(Node):
     # -- time ------------------------------------------------------------------------
     @property
     def t(self) -> float:
-        return self.t_ns / NS_PER_S
+        return self.sim_time.nanoseconds / 1e9
+
+    def _sample_time(self, k: int) -> Time:
+        return Time(nanoseconds=k * self.sample_period.nanoseconds)
 
     def _stamp(self) -> TimeMsg:
-        return TimeMsg(sec=self.t_ns // NS_PER_S, nanosec=self.t_ns % NS_PER_S)
+        return self.sim_time.to_msg()
 
     def _publish_clock(self) -> None:
         self.pub_clock.publish(ClockMsg(clock=self._stamp()))
@@ -199,7 +201,7 @@ class PlantNode(Node):
         self._log_valve_state()
         if reason:
             self._last_warning = reason
-            self._warn(reason)
+            self.get_logger().warning(reason, throttle_duration_sec=1.0)
         if self.mode == "lockstep" and self.running:
             self.command_received = True
             self._lockstep_advance()
@@ -208,12 +210,6 @@ class PlantNode(Node):
         if self.mode == "realtime":
             return max(time.monotonic() - self._wall_start, self.process.t)
         return self.t
-
-    def _warn(self, text: str) -> None:
-        now = time.monotonic()
-        if now - self._warn_at >= 1.0:  # throttled: at most one warning a second
-            self._warn_at = now
-            self.get_logger().warning(text)
 
     def _log_valve_state(self) -> None:
         """WARN when the fail-safe engages and when a command releases it."""
@@ -244,17 +240,17 @@ class PlantNode(Node):
     # -- realtime and accelerated ------------------------------------------------------
     def _on_realtime_sample(self) -> None:
         self.k += 1
-        self.t_ns = self.k * self.T_s_ns
+        self.sim_time = self._sample_time(self.k)
         if not self._check_stop():
             self._publish_sample()
 
     def _on_accelerated_tick(self) -> None:
         if not self.running:
             return
-        next_sample = (self.k + 1) * self.T_s_ns
-        self.t_ns = min(self.t_ns + self.clock_step_ns, next_sample)
+        next_sample = self._sample_time(self.k + 1)
+        self.sim_time = min(self.sim_time + self.clock_step, next_sample)
         self._publish_clock()
-        if self.t_ns == next_sample:
+        if self.sim_time == next_sample:
             self.k += 1
             if not self._check_stop():  # as in lockstep: no sample at the stop time
                 self._publish_sample()
@@ -307,13 +303,13 @@ class PlantNode(Node):
     def _lockstep_advance(self) -> None:
         """The sample's command is in (or timed out): integrate to the next sample."""
         self.k += 1
-        self.t_ns = self.k * self.T_s_ns
+        self.sim_time = self._sample_time(self.k)
         if self._check_stop():
             return
         self._lockstep_begin_sample()
 
     def _check_stop(self) -> bool:
-        if self.stop_ns and self.t_ns >= self.stop_ns and not self.finished:
+        if self.stop_time is not None and self.sim_time >= self.stop_time and not self.finished:
             self.process.advance_to(self.t)
             self.finished = True
             self.running = False
@@ -332,7 +328,8 @@ class PlantNode(Node):
             return
         now = time.monotonic()
         if now - self.waiting_since > self.step_timeout:
-            self._warn(f"lockstep: no command within {self.step_timeout} s at t = {self.t} s; going on without it")
+            self.get_logger().warning(f"lockstep: no command within {self.step_timeout} s at t = {self.t} s; "
+                                      "going on without it", throttle_duration_sec=1.0)
             self._lockstep_advance()
         elif now - self._clock_sent > CLOCK_REPEAT:
             self._clock_sent = now
