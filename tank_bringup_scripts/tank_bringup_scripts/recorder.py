@@ -40,13 +40,14 @@ from rclpy.expand_topic_name import expand_topic_name
 
 from tank_bringup_scripts.bag_io import BagWriter, SampleClock
 from tank_plant.ros.names import STACK_TOPICS, Topics, message_class
-from tank_plant.ros.parameters import ParameterSpec, declare_parameters
+from tank_plant.ros.parameters import declare_parameters
+from tank_plant.table import Setting
 from tank_plant.ros.runner import run_node
 SPECS = [
-    ParameterSpec("bag", "output bag directory (must not exist)", read_only=True),
-    ParameterSpec("topics", "relative topic names to record; empty: all of the stack", read_only=True),
-    ParameterSpec("wait_for", "topics that must have a publisher before 'recorder ready' is printed", read_only=True),
-    ParameterSpec("flush_period", "wall seconds between flushes of complete chunks to disk", minimum=0.01, read_only=True),
+    Setting("bag", "output bag directory (must not exist)", read_only=True),
+    Setting("topics", "relative topic names to record; empty: all of the stack", read_only=True),
+    Setting("wait_for", "topics that must have a publisher before 'recorder ready' is printed", read_only=True),
+    Setting("flush_period", "wall seconds between flushes of complete chunks to disk", minimum=0.01, read_only=True),
 ]
 #: Longest wall time [s] a message waits for the /clock published after it.
 CLOCK_WAIT = 1.0

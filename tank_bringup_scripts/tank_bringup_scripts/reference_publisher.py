@@ -17,11 +17,12 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from tank_mpc.reference import ReferenceProfile
 from tank_plant.params import package_config, read_parameter_files
 from tank_plant.ros.names import DEFAULT_NAMESPACE, LATCHED_QOS, Topics
-from tank_plant.ros.parameters import ParameterSpec, declare_parameters
+from tank_plant.ros.parameters import declare_parameters
+from tank_plant.table import Setting
 from tank_plant.ros.runner import run_node
 SPECS = [
-    ParameterSpec("scenario.reference_times", "breakpoint times [s], increasing", read_only=True),
-    ParameterSpec("scenario.reference_levels", "levels from each breakpoint on [m]", read_only=True),
+    Setting("scenario.reference_times", "breakpoint times [s], increasing", read_only=True),
+    Setting("scenario.reference_levels", "levels from each breakpoint on [m]", read_only=True),
 ]
 
 

@@ -31,7 +31,7 @@ from rclpy.time import Time
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String
 
-from tank_estimator.filters import TUNING_NAMES, EstimatorTuning, make_filter
+from tank_estimator.filters import EstimatorTuning, make_filter
 from tank_estimator.pairing import PairingResult, SamplePairing
 from tank_plant.estimate import StateEstimate
 from tank_plant.modes import DESIGN_MODELS, design_model
@@ -39,24 +39,20 @@ from tank_plant.params import package_config, read_parameter_files
 from tank_plant.ros.diagnostics import diagnostic_array, diagnostic_status
 from tank_plant.ros.graph import publishers_matched
 from tank_plant.ros.names import DATA_QOS, DEFAULT_NAMESPACE, LATCHED_QOS, Topics
-from tank_plant.ros.parameters import ParameterSpec, accepted, declare_parameters, declare_tank_parameters, rejected
+from tank_plant.ros.parameters import accepted, declare_parameters, declare_tank_parameters, rejected
+from tank_plant.table import Setting
 from tank_plant.ros.runner import run_node
 
 #: How often a measurement's wait for its applied flow is checked [wall s].
 INPUT_WAIT_PERIOD = 0.01
 
-ESTIMATOR_SPECS = [
-    ParameterSpec(TUNING_NAMES["q_h"], "process noise of the level Q_w[0,0] [m^2]", minimum=0.0),
-    ParameterSpec(TUNING_NAMES["q_d"], "process noise of the disturbance Q_w[1,1] [(m^3/s)^2]", minimum=0.0),
-    ParameterSpec(TUNING_NAMES["R"], "measurement noise variance R [m^2]", minimum=1e-12),
-    ParameterSpec(TUNING_NAMES["p0_h"], "initial covariance of the level [m^2]", minimum=0.0, read_only=True),
-    ParameterSpec(TUNING_NAMES["p0_d"], "initial covariance of the disturbance [(m^3/s)^2]", minimum=0.0, read_only=True),
-    ParameterSpec(TUNING_NAMES["d0"], "initial disturbance estimate [m^3/s]", minimum=-1.0, maximum=1.0, read_only=True),
-    ParameterSpec("measurement_margin", "measured levels outside [-margin, h_max + margin] are rejected [m]", minimum=0.0, maximum=1.0),
-    ParameterSpec("stale_after", "no good measurement for this long -> estimate stale [s]", minimum=1e-3),
-    ParameterSpec("input_wait", "wall seconds a measurement waits for the sample's applied flow", minimum=0.0, maximum=10.0),
+ESTIMATOR_SPECS = [*EstimatorTuning.table().values(),
+    Setting("measurement_margin", "measured levels outside [-margin, h_max + margin] are rejected", "m",
+            minimum=0.0, maximum=1.0),
+    Setting("stale_after", "no good measurement for this long -> estimate stale", "s", minimum=1e-3),
+    Setting("input_wait", "wall seconds a measurement waits for the sample's applied flow", "s", minimum=0.0,
+            maximum=10.0),
 ]
-TUNABLE = {TUNING_NAMES["q_h"], TUNING_NAMES["q_d"], TUNING_NAMES["R"]}
 
 
 class EstimatorNode(Node):

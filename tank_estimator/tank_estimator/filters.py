@@ -24,51 +24,39 @@ import math
 import os
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Any, Mapping
+
 
 import casadi as ca
 import numpy as np
 
 from tank_plant.model import DESIGN_LEVEL_FLOOR, LinearModel, TankParameters, euler_step, linearise, outflow
-from tank_plant.params import load_config, require
-
-TUNING_NAMES = {
-    "q_h": "estimator.process_noise_level",
-    "q_d": "estimator.process_noise_disturbance",
-    "R": "estimator.measurement_noise",
-    "p0_h": "estimator.initial_covariance_level",
-    "p0_d": "estimator.initial_covariance_disturbance",
-    "d0": "estimator.initial_disturbance",
-}
+from tank_plant.params import load_config
+from tank_plant.table import SettingsTable, setting
 
 H = np.array([[1.0, 0.0]])
 
 
 @dataclass(frozen=True)
-class EstimatorTuning:
-    """Covariances of the offset-free filters (SPEC section 4 defaults in estimator.yaml).
+class EstimatorTuning(SettingsTable):
+    """Covariances of the offset-free filters (SPEC section 4 defaults in estimator.yaml):
+    Q_w = diag(q_h, q_d) process noise, R measurement noise, P_0 = diag(p0_h, p0_d), d_0."""
 
-    ``q_h`` [m^2] and ``q_d`` [(m^3/s)^2] process noise; ``R`` [m^2] measurement
-    noise; ``p0_h``, ``p0_d`` initial covariance; ``d0`` initial disturbance [m^3/s].
-    """
-
-    q_h: float
-    q_d: float
-    R: float
-    p0_h: float
-    p0_d: float
-    d0: float = 0.0
+    q_h: float = setting("estimator.process_noise_level", "process noise of the level Q_w[0,0]", "m^2",
+                         minimum=0.0)
+    q_d: float = setting("estimator.process_noise_disturbance", "process noise of the disturbance Q_w[1,1]",
+                         "(m^3/s)^2", minimum=0.0)
+    R: float = setting("estimator.measurement_noise", "measurement noise variance R", "m^2", minimum=0.0,
+                       open_minimum=True)
+    p0_h: float = setting("estimator.initial_covariance_level", "initial covariance of the level P_0[0,0]", "m^2",
+                          minimum=0.0, read_only=True)
+    p0_d: float = setting("estimator.initial_covariance_disturbance",
+                          "initial covariance of the disturbance P_0[1,1]", "(m^3/s)^2", minimum=0.0, read_only=True)
+    d0: float = setting("estimator.initial_disturbance",
+                        "initial disturbance estimate d_0 when the flow before the first measurement is unknown",
+                        "m^3/s", minimum=-1.0, maximum=1.0, read_only=True, default=0.0)
 
     def __post_init__(self) -> None:
-        for field, name in TUNING_NAMES.items():
-            value = getattr(self, field)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
-                raise ValueError(f"{name} must be a finite number, got {value!r}")
-        for field in ("q_h", "q_d", "p0_h", "p0_d"):
-            if getattr(self, field) < 0.0:
-                raise ValueError(f"{TUNING_NAMES[field]} must be >= 0, got {getattr(self, field)}")
-        if self.R <= 0.0:
-            raise ValueError(f"{TUNING_NAMES['R']} must be > 0, got {self.R}")
+        self.check_table()
 
     @property
     def Q_w(self) -> np.ndarray:
@@ -77,13 +65,6 @@ class EstimatorTuning:
     @property
     def P_0(self) -> np.ndarray:
         return np.diag([self.p0_h, self.p0_d])
-
-    @classmethod
-    def from_mapping(cls, values: Mapping[str, Any], source: str = "parameters") -> "EstimatorTuning":
-        return cls(**{field: require(values, name, float, source) for field, name in TUNING_NAMES.items()})
-
-    def to_mapping(self) -> dict[str, float]:
-        return {name: getattr(self, field) for field, name in TUNING_NAMES.items()}
 
 
 def load_estimator_tuning(*paths: str | os.PathLike[str]) -> EstimatorTuning:

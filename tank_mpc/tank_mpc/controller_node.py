@@ -49,8 +49,9 @@ from tank_plant.ros.names import (
     CLOCK_SUBSCRIPTION_QOS, COMMAND_QOS, DATA_QOS, DEFAULT_NAMESPACE, LATCHED_QOS, Topics,
 )
 from tank_plant.ros.parameters import (
-    ParameterSpec, accepted, check_choices, declare_parameters, declare_tank_parameters, rejected,
+    accepted, check_choices, declare_parameters, declare_tank_parameters, rejected,
 )
+from tank_plant.table import Setting
 from tank_plant.ros.runner import run_node
 
 WATCHDOG_PERIOD = 0.005
@@ -73,11 +74,11 @@ _RANGES = {"N": (1, 1000), "nmpc_max_iter": (1, 100000), "lmpc_max_iter": (1, 10
            "rho_2": (0.0, None), "h_min": (0.0, None), "h_max": (0.0, None)}
 
 CONTROLLER_SPECS = [
-    ParameterSpec("mode", "controller: nmpc | lmpc (switchable at run time)", choices=MODES),
-    ParameterSpec("nmpc.solver", "NMPC solver: sqp (SQP + qpOASES, fastest for N <= 20) | fatrop (structure-exploiting, for long horizons) | ipopt", read_only=True, choices=SOLVERS),
-    ParameterSpec("estimate_timeout", "an estimate older than this is stale [s]", minimum=1e-3),
-    ParameterSpec("estimate_wait", "wall seconds a sample waits for its estimate", minimum=0.0, maximum=60.0),
-] + [ParameterSpec(name, _DESCRIPTIONS[attr], *_RANGES.get(attr, (None, None))) for attr, (name, _) in SETTING_NAMES.items()]
+    Setting("mode", "controller: nmpc | lmpc (switchable at run time)", choices=MODES, kind=str),
+    Setting("nmpc.solver", "NMPC solver: sqp (SQP + qpOASES, fastest for N <= 20) | fatrop (structure-exploiting, for long horizons) | ipopt", read_only=True, choices=SOLVERS, kind=str),
+    Setting("estimate_timeout", "an estimate older than this is stale [s]", minimum=1e-3),
+    Setting("estimate_wait", "wall seconds a sample waits for its estimate", minimum=0.0, maximum=60.0),
+] + [Setting(name, _DESCRIPTIONS[attr], *_RANGES.get(attr, (None, None))) for attr, (name, _) in SETTING_NAMES.items()]
 
 
 class ControllerNode(Node):

@@ -12,6 +12,7 @@
     seed: 0                       # of the measurement noise
     command_timeout: 6.0          # no command for this long [s] -> valve to failsafe_flow
     failsafe_flow: 0.0            # [m^3/s]; 0 closes the inlet
+    stop_time: 0.0                # sim time [s] at which the plant stops and exits; 0 runs forever (read-only)
     lockstep:
       autostart: true             # lockstep, accelerated: start when a controller and an estimator are connected; false: wait for ~/start
       wait_for_subscribers: [""]  # node names that must subscribe to every plant topic first (e.g. ["recorder"])

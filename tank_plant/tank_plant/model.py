@@ -18,82 +18,48 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import casadi as ca
 import numpy as np
 
-from tank_plant.params import load_config, package_config, require
-
-#: Parameter names in the ROS parameter files (``tank.yaml``), flattened.
-PARAMETER_NAMES = {
-    "k_v": "tank.valve_coefficient",
-    "h_max": "tank.height",
-    "R1": "tank.radius_top",
-    "R2": "tank.radius_bottom",
-    "q_min": "tank.inlet_flow_min",
-    "q_max": "tank.inlet_flow_max",
-    "h_L": "tank.linearisation_level",
-    "T_s": "sample_time",
-}
+from tank_plant.params import load_config, package_config
+from tank_plant.table import SettingsTable, setting
 
 
 @dataclass(frozen=True)
-class TankParameters:
-    """Physical parameters of the tank and its sampling.
+class TankParameters(SettingsTable):
+    """Physical parameters of the tank and its sampling (``config/tank.yaml``, read-only in
+    every node). The flow ``q_L = k_v*sqrt(h_L)`` is derived (paper, Remark 1), never given."""
 
-    ``k_v`` valve coefficient [m^2.5/s]; ``h_max`` height [m]; ``R1`` top radius,
-    ``R2`` bottom radius [m]; ``q_min``, ``q_max`` inlet flow bounds [m^3/s];
-    ``h_L`` linearisation level [m]; ``T_s`` sample time [s]. The linearisation
-    flow ``q_L = k_v*sqrt(h_L)`` is derived (paper, Remark 1), never given.
-    """
-
-    k_v: float
-    h_max: float
-    R1: float
-    R2: float
-    q_min: float
-    q_max: float
-    h_L: float
-    T_s: float
+    k_v: float = setting("tank.valve_coefficient", "valve coefficient k_v, q_out = k_v*sqrt(h)", "m^2.5/s",
+                         minimum=0.0, open_minimum=True, read_only=True)
+    h_max: float = setting("tank.height", "tank height h_max; it overflows above", "m",
+                           minimum=0.0, open_minimum=True, read_only=True)
+    R1: float = setting("tank.radius_top", "radius at the top R1 (h = h_max)", "m",
+                        minimum=0.0, open_minimum=True, read_only=True)
+    R2: float = setting("tank.radius_bottom", "radius at the bottom R2 (h = 0)", "m",
+                        minimum=0.0, open_minimum=True, read_only=True)
+    q_min: float = setting("tank.inlet_flow_min", "lower inlet flow bound q_min (a valve cannot pump out)",
+                           "m^3/s", minimum=0.0, read_only=True)
+    q_max: float = setting("tank.inlet_flow_max", "upper inlet flow bound q_max", "m^3/s", minimum=0.0,
+                           read_only=True)
+    h_L: float = setting("tank.linearisation_level", "linearisation level h_L (q_L = k_v*sqrt(h_L))", "m",
+                         minimum=0.0, open_minimum=True, read_only=True)
+    T_s: float = setting("sample_time", "sample time T_s", "s", minimum=0.0, open_minimum=True, read_only=True)
 
     def __post_init__(self) -> None:
-        for name in PARAMETER_NAMES:
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
-                raise ValueError(f"{PARAMETER_NAMES[name]} must be a finite number, got {value!r}")
-        for name in ("k_v", "h_max", "R1", "R2", "T_s"):
-            if getattr(self, name) <= 0.0:
-                raise ValueError(f"{PARAMETER_NAMES[name]} must be > 0, got {getattr(self, name)}")
-        if self.q_min < 0.0:
-            raise ValueError(f"{PARAMETER_NAMES['q_min']} must be >= 0 (a valve cannot pump out), got {self.q_min}")
+        self.check_table()
+        t = self.table()
         if not self.q_min < self.q_max:
-            raise ValueError(
-                f"{PARAMETER_NAMES['q_min']} must be < {PARAMETER_NAMES['q_max']}, got {self.q_min} >= {self.q_max}"
-            )
+            raise ValueError(f"{t['q_min'].name} must be < {t['q_max'].name}, got {self.q_min} >= {self.q_max}")
         if not 0.0 < self.h_L < self.h_max:
-            raise ValueError(
-                f"{PARAMETER_NAMES['h_L']} must lie in (0, {PARAMETER_NAMES['h_max']}) = (0, {self.h_max}), got {self.h_L}"
-            )
+            raise ValueError(f"{t['h_L'].name} must lie in (0, {t['h_max'].name}) = (0, {self.h_max}), got {self.h_L}")
 
     @property
     def q_L(self) -> float:
         """Steady-state inlet flow at the linearisation level [m^3/s]."""
         return steady_state_flow(self.h_L, self)
-
-    @classmethod
-    def from_mapping(cls, values: Mapping[str, Any], source: str = "parameters") -> "TankParameters":
-        """Build from flattened ROS parameter names (see :data:`PARAMETER_NAMES`)."""
-        return cls(**{field: require(values, name, float, source) for field, name in PARAMETER_NAMES.items()})
-
-    def to_mapping(self) -> dict[str, float]:
-        """The flattened ROS parameter names and values."""
-        return {name: getattr(self, field) for field, name in PARAMETER_NAMES.items()}
-
-    def replace(self, **changes: float) -> "TankParameters":
-        values = {field: getattr(self, field) for field in PARAMETER_NAMES}
-        values.update(changes)
-        return TankParameters(**values)
 
 
 def default_tank_file() -> str:

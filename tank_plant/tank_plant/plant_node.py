@@ -39,8 +39,9 @@ from tank_plant.ros.diagnostics import diagnostic_array, diagnostic_status
 from tank_plant.ros.graph import publishers_matched
 from tank_plant.ros.names import DATA_QOS, DEFAULT_NAMESPACE, Topics
 from tank_plant.ros.parameters import (
-    ParameterSpec, accepted, check_choices, declare_parameters, declare_tank_parameters, rejected,
+    accepted, check_choices, declare_parameters, declare_tank_parameters, rejected,
 )
+from tank_plant.table import Setting
 from tank_plant.ros.runner import run_node
 
 CLOCK_MODES = ("realtime", "accelerated", "lockstep")
@@ -54,23 +55,23 @@ WAITING_LOG_PERIOD = 5.0
 
 
 PLANT_SPECS = [
-    ParameterSpec("clock_mode", "realtime | accelerated | lockstep", read_only=True, choices=CLOCK_MODES),
-    ParameterSpec("real_time_factor", "accelerated mode: sim seconds per wall second", minimum=1e-3, maximum=1e4, read_only=True),
-    ParameterSpec("clock_step", "accelerated mode: /clock step [s of sim time]", minimum=1e-3, maximum=10.0, read_only=True),
-    ParameterSpec("initial_level", "level at start h(0) [m]", minimum=0.0, read_only=True),
-    ParameterSpec("initial_flow", "inlet flow before the first command [m^3/s]; < 0: steady state of h(0)", read_only=True),
-    ParameterSpec("disturbance", "unmeasured inlet-flow disturbance [m^3/s]", minimum=-1.0, maximum=1.0),
-    ParameterSpec("disturbance_start", "sim time the disturbance starts [s]", minimum=0.0),
-    ParameterSpec("noise_std", "measurement noise standard deviation [m]", minimum=0.0, maximum=1.0, read_only=True),
-    ParameterSpec("seed", "seed of the measurement noise", minimum=0, read_only=True),
-    ParameterSpec("command_timeout", "no valid command for this long [s] -> fail-safe flow", minimum=1e-3),
-    ParameterSpec("failsafe_flow", "fail-safe inlet flow [m^3/s] (0 closes the inlet)", minimum=0.0),
-    ParameterSpec("stop_time", "sim time [s] at which the plant stops and exits; 0 runs forever", minimum=0.0, read_only=True),
-    ParameterSpec("lockstep.autostart", "lockstep and accelerated: start once a controller and an estimator are "
+    Setting("clock_mode", "realtime | accelerated | lockstep", read_only=True, choices=CLOCK_MODES, kind=str),
+    Setting("real_time_factor", "accelerated mode: sim seconds per wall second", minimum=1e-3, maximum=1e4, read_only=True),
+    Setting("clock_step", "accelerated mode: /clock step [s of sim time]", minimum=1e-3, maximum=10.0, read_only=True),
+    Setting("initial_level", "level at start h(0) [m]", minimum=0.0, read_only=True),
+    Setting("initial_flow", "inlet flow before the first command [m^3/s]; < 0: steady state of h(0)", read_only=True),
+    Setting("disturbance", "unmeasured inlet-flow disturbance [m^3/s]", minimum=-1.0, maximum=1.0),
+    Setting("disturbance_start", "sim time the disturbance starts [s]", minimum=0.0),
+    Setting("noise_std", "measurement noise standard deviation [m]", minimum=0.0, maximum=1.0, read_only=True),
+    Setting("seed", "seed of the measurement noise", minimum=0, read_only=True),
+    Setting("command_timeout", "no valid command for this long [s] -> fail-safe flow", minimum=1e-3),
+    Setting("failsafe_flow", "fail-safe inlet flow [m^3/s] (0 closes the inlet)", minimum=0.0),
+    Setting("stop_time", "sim time [s] at which the plant stops and exits; 0 runs forever", minimum=0.0, read_only=True),
+    Setting("lockstep.autostart", "lockstep and accelerated: start once a controller and an estimator are "
                   "connected (false: wait for ~/start)", read_only=True),
-    ParameterSpec("lockstep.wait_for_subscribers", "lockstep and accelerated: node names (e.g. recorder) that must "
+    Setting("lockstep.wait_for_subscribers", "lockstep and accelerated: node names (e.g. recorder) that must "
                   "subscribe to every plant topic before it starts", read_only=True),
-    ParameterSpec("lockstep.step_timeout", "lockstep: wall seconds to wait for a sample's command", minimum=1e-3, maximum=60.0),
+    Setting("lockstep.step_timeout", "lockstep: wall seconds to wait for a sample's command", minimum=1e-3, maximum=60.0),
 ]
 
 
@@ -81,8 +82,6 @@ class PlantNode(Node):
         super().__init__("plant", namespace=kwargs.pop("namespace", DEFAULT_NAMESPACE), **kwargs)
         self.params = declare_tank_parameters(self)
         defaults = read_parameter_files([package_config("tank_plant", "plant.yaml")])
-        defaults["stop_time"] = 0.0
-        defaults.setdefault("lockstep.wait_for_subscribers", [""])
         values = declare_parameters(self, PLANT_SPECS, defaults)
         if values["initial_level"] > self.params.h_max:
             raise ValueError(f"parameter 'initial_level' must be <= tank.height ({self.params.h_max}), got {values['initial_level']}")
