@@ -30,6 +30,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration as RclpyDuration
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.serialization import deserialize_message
 from rclpy.time import Time
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
@@ -57,6 +58,12 @@ from tank_plant.ros.runner import run_node
 WATCHDOG_PERIOD = 0.005
 #: The sample timer fires this fraction of T_s before the estimate of the sample is due.
 SAMPLE_LEAD = 0.25
+#: A reference trajectory may have at most this many points; a serialized message larger than
+#: MAX_TRAJECTORY_BYTES (a generous bound for that many one-level points) is refused unread.
+MAX_TRAJECTORY_POINTS = 10_000
+MAX_TRAJECTORY_BYTES = 4096 + 128 * MAX_TRAJECTORY_POINTS
+#: Reference statuses on /diagnostics: at most one per this many wall seconds [s].
+REFERENCE_STATUS_PERIOD = 0.05
 #: Severity of a decision -> diagnostic level.
 LEVELS = {OK: DiagnosticStatus.OK, WARN: DiagnosticStatus.WARN, ERROR: DiagnosticStatus.ERROR}
 
@@ -104,9 +111,12 @@ class ControllerNode(Node):
         # current reference, and volatile, so that `ros2 topic pub` with its default QoS is heard
         # too. A latched publisher reaches both; FirstDelivery takes its message once.
         self.reference_once = FirstDelivery()
+        # The trajectory arrives serialized: one too large to use is refused before it costs
+        # the time to deserialize it (a 100 000-point message takes seconds).
         for qos in (LATCHED_QOS, COMMAND_QOS):
             self.create_subscription(Float64, Topics.SETPOINT, self._once(self._on_setpoint), qos)
-            self.create_subscription(JointTrajectory, Topics.REFERENCE_TRAJECTORY, self._once(self._on_trajectory), qos)
+            self.create_subscription(JointTrajectory, Topics.REFERENCE_TRAJECTORY, self._once(self._on_trajectory_raw),
+                                     qos, raw=True)
         self.clock_subscription = self.create_subscription(ClockMsg, Topics.CLOCK, self._on_clock,
                                                            CLOCK_SUBSCRIPTION_QOS)
 
@@ -117,9 +127,13 @@ class ControllerNode(Node):
         self.sample_timer = None
         self.first_clock: Time | None = None  # the first /clock message (sim time)
         self.reference_source = "none"
+        self.references_received = self.references_rejected = 0
+        self._pending_reference_status: tuple | None = None
+        self._reference_status_sent = -math.inf
         self._mode_event = ""
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(WATCHDOG_PERIOD, self._on_watchdog, clock=steady)
+        self.create_timer(REFERENCE_STATUS_PERIOD, self._flush_reference_status, clock=steady)
         self.create_timer(1.0, self._on_idle_status, clock=steady)
         self.pub_mode.publish(String(data=self.supervisor.mode))
         self.get_logger().info(f"controller ready: mode={self.supervisor.mode}, N={self.supervisor.settings.N}, "
@@ -173,7 +187,18 @@ class ControllerNode(Node):
             return
         self._set_reference(ReferenceProfile.constant(value), "setpoint")
 
+    def _on_trajectory_raw(self, data: bytes) -> None:
+        if len(data) > MAX_TRAJECTORY_BYTES:
+            self._reject_reference(f"rejected reference trajectory: {len(data)} bytes, more than the "
+                                   f"{MAX_TRAJECTORY_BYTES} of {MAX_TRAJECTORY_POINTS} points")
+            return
+        self._on_trajectory(deserialize_message(data, JointTrajectory))
+
     def _on_trajectory(self, msg: JointTrajectory) -> None:
+        if len(msg.points) > MAX_TRAJECTORY_POINTS:
+            self._reject_reference(f"rejected reference trajectory: {len(msg.points)} points, more than "
+                                   f"{MAX_TRAJECTORY_POINTS}")
+            return
         if not msg.points:
             self._reject_reference("rejected reference trajectory: it has no points")
             return
@@ -198,16 +223,33 @@ class ControllerNode(Node):
     def _reject_reference(self, reason: str) -> None:
         """A reference that cannot be used: the previous one stays; the reason is logged
         (throttled) and published on /diagnostics (WARN)."""
+        self.references_rejected += 1
         self.get_logger().warning(reason + "; keeping the previous reference", throttle_duration_sec=1.0)
-        self._publish_status(DiagnosticStatus.WARN, reason, {"reference_source": self.reference_source})
+        self._reference_status(DiagnosticStatus.WARN, reason, {})
 
     def _set_reference(self, profile: ReferenceProfile, source: str) -> None:
         warning = self.supervisor.set_reference(profile)
         if warning:
             self.get_logger().warning(warning, throttle_duration_sec=1.0)
         self.reference_source = source
-        self._publish_status(DiagnosticStatus.WARN if warning else DiagnosticStatus.OK, warning or "reference received",
-                             {"reference_source": source, "reference_levels_m": list(self.supervisor.reference.levels)})
+        self.references_received += 1
+        self._reference_status(DiagnosticStatus.WARN if warning else DiagnosticStatus.OK, warning or "reference received",
+                               {"reference_levels_m": list(self.supervisor.reference.levels)})
+
+    def _reference_status(self, level: bytes, message: str, values: dict) -> None:
+        """A reference status goes out at once, or, within REFERENCE_STATUS_PERIOD of the last
+        one (a flood of references), the newest of them when the period is over."""
+        values = {"reference_source": self.reference_source, "references_received": self.references_received,
+                  "references_rejected": self.references_rejected, **values}
+        self._pending_reference_status = (level, message, values)
+        if time.monotonic() - self._reference_status_sent >= REFERENCE_STATUS_PERIOD:
+            self._flush_reference_status()
+
+    def _flush_reference_status(self) -> None:
+        if self._pending_reference_status is not None:
+            self._reference_status_sent = time.monotonic()
+            self._publish_status(*self._pending_reference_status)
+            self._pending_reference_status = None
 
     # -- timing of the sample -------------------------------------------------------------
     def _on_sample_timer(self) -> None:
