@@ -18,6 +18,7 @@ from tank_bringup_scripts.scenario import Scenario
 from tank_estimator.filters import EstimatorTuning, make_filter
 from tank_mpc.base import RecedingHorizonController
 from tank_mpc.lmpc import LMPC
+from tank_mpc.ltv import LTVMPC
 from tank_mpc.nmpc import NMPC
 from tank_mpc.settings import MPCSettings
 from tank_plant.model import TankParameters
@@ -25,7 +26,7 @@ from tank_plant.simulator import TankSimulator
 
 MODES = ("nmpc", "lmpc")
 #: The design model of each controller, and so which filter it uses.
-DESIGN_MODEL = {"nmpc": "nonlinear", "lmpc": "linear"}
+DESIGN_MODEL = {"nmpc": "nonlinear", "lmpc": "linear", "ltv": "nonlinear"}
 CSV_COLUMNS = ("t_s", "reference_m", "level_m", "level_estimate_m", "disturbance_estimate_m3s",
                "inlet_flow_m3s", "solve_time_s")
 
@@ -35,6 +36,8 @@ def make_controller(mode: str, params: TankParameters, settings: MPCSettings, nm
         return NMPC(params, settings, solver=nmpc_solver)
     if mode == "lmpc":
         return LMPC(params, settings)
+    if mode == "ltv":
+        return LTVMPC(params, settings)
     raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
 
 

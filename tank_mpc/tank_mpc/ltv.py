@@ -1,0 +1,266 @@
+r"""Successive-linearisation MPC (linear time-varying), one sparse QP a sample for OSQP.
+
+SPEC section 7. At sample t, with x_0 = h_hat(t), u_{-1} = u(t - T_s) and d = d_hat(t):
+
+1. Nominal inputs: the previous optimal inputs shifted by one sample,
+   ubar = (u*_1, ..., u*_{N-1}, u*_{N-1}); at the first sample, after a failure
+   and after :meth:`reset`, u_{-1} held: ubar_k = u_{-1}.
+2. Nominal levels by the Euler design model f = :func:`tank_plant.model.euler_step`:
+   xbar_0 = x_0, xbar_{k+1} = f(xbar_k, ubar_k, d).
+3. Linearisation of that same f along (xbar, ubar) by automatic differentiation,
+   A_k = df/dx (xbar_k, ubar_k, d) [-], B_k = df/du (xbar_k, ubar_k, d) [s/m^2]::
+
+       x_{k+1} = f_k + A_k (x_k - xbar_k) + B_k (u_k - ubar_k),   f_k = f(xbar_k, ubar_k, d)
+
+   One CasADi function (:attr:`LTVMPC.linearisation`, a ``mapaccum`` of the stage
+   function over N stages) returns xbar_1..xbar_N, A_0..A_{N-1}, B_0..B_{N-1} at once.
+4. One QP with the cost and constraints of :mod:`tank_mpc.settings` (the NMPC's and
+   LMPC's: tracking, input-rate, soft level bounds with slacks s_k and weights
+   rho_1, rho_2, input and rate bounds). No iteration within a sample.
+
+QP in absolute units, v = (u_0, x_1, s_1, ..., u_{N-1}, x_N, s_N), the inputs scaled,
+u_k = q_span * v_u (q_span = q_max - q_min), as in the LMPC::
+
+    min 1/2 v' P v + q' v    s.t.  l <= A v <= u
+
+* dynamics rows   x_{k+1} - A_k x_k - B_k u_k = f_k - A_k xbar_k - B_k ubar_k
+                  (k = 0: x_0 = xbar_0 is fixed, the row is x_1 - B_0 u_0 = f_0 - B_0 ubar_0)
+* rate rows       dq_min <= u_k - u_{k-1} <= dq_max              (k = 0: u_{-1} = u_prev)
+* soft level rows x_k + s_k >= h_min,  x_k - s_k <= h_max        (k = 1..N)
+* bound rows      q_min <= u_k <= q_max,  s_k >= 0
+
+P is constant (the weights only). The sparsity of A is fixed when the controller is
+built (``setup`` once): every sample only the 2N - 1 entries that hold A_k and B_k
+(``Ax``, at indices found once) and the vectors q, l, u change. The solution is
+polished and OSQP is warm-started from the previous primal-dual solution shifted by
+one stage. Solver limits are the LMPC's (``lmpc.max_iterations``, ``lmpc.tolerance``).
+"""
+from __future__ import annotations
+
+import time
+
+import casadi as ca
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from tank_mpc.base import RecedingHorizonController
+from tank_mpc.settings import MPCSettings, MPCSolution
+from tank_plant.model import TankParameters, euler_step
+
+#: Rows of the QP per stage: dynamics, rate, level >=, level <=, input bound, slack >= 0.
+ROWS_PER_STAGE = 6
+#: Variables of the QP per stage: u_k (scaled), x_{k+1}, s_{k+1}.
+VARIABLES_PER_STAGE = 3
+
+
+def euler_linearisation(params: TankParameters, N: int) -> ca.Function:
+    r"""``(x_0, ubar[N], d) -> (xbar[N], A[N], B[N])`` (row vectors): the Euler design
+    model rolled out from x_0 under ubar, xbar_{k+1} = f(xbar_k, ubar_k, d) (k = 0..N-1,
+    so xbar holds xbar_1..xbar_N), and its Jacobians A_k = df/dx, B_k = df/du at
+    (xbar_k, ubar_k, d) by automatic differentiation of :func:`euler_step`."""
+    x, u, d = ca.SX.sym("x"), ca.SX.sym("u"), ca.SX.sym("d")
+    f = euler_step(x, u, d, params)
+    stage = ca.Function("euler_stage", [x, u, d], [f, ca.jacobian(f, x), ca.jacobian(f, u)],
+                        ["x", "u", "d"], ["f", "A", "B"])
+    rollout = stage.mapaccum("euler_rollout", N)  # f feeds back into x; A, B are stacked
+    x0, ubar, d_sym = ca.SX.sym("x0"), ca.SX.sym("ubar", 1, N), ca.SX.sym("d")
+    xbar, A, B = rollout(x0, ubar, ca.repmat(d_sym, 1, N))
+    return ca.Function("euler_linearisation", [x0, ubar, d_sym], [xbar, A, B],
+                       ["x0", "ubar", "d"], ["xbar", "A", "B"])
+
+
+class LTVMPC(RecedingHorizonController):
+    """Successive-linearisation (LTV) MPC (see the module docstring)."""
+
+    name = "ltv"
+
+    def __init__(self, params: TankParameters, settings: MPCSettings) -> None:
+        super().__init__(params, settings)
+        N, st = settings.N, settings
+        n = VARIABLES_PER_STAGE * N
+        self._iu, self._ix, self._isl = (np.arange(j, n, VARIABLES_PER_STAGE) for j in range(3))
+        self.linearisation = euler_linearisation(params, N)
+        # The same function with one input vector (x_0, ubar, d) and one output vector
+        # (xbar, A, B): a third less call overhead from Python than three of each.
+        packed_in = ca.SX.sym("x0_ubar_d", N + 2)
+        packed_out = self.linearisation(packed_in[0], packed_in[1:N + 1].T, packed_in[N + 1])
+        self._packed_linearisation = ca.Function("euler_linearisation_packed", [packed_in],
+                                                 [ca.vertcat(*(v.T for v in packed_out))])
+        self._q_span = params.q_max - params.q_min
+        scale = np.ones(n)
+        scale[self._iu] = self._q_span
+        self._scale = scale
+        self._P = self._cost_matrix()
+        self._A, self._iA, self._iB = self._constraint_matrix()
+        self._templates()
+        self._solver = osqp.OSQP()
+        self._solver.setup(
+            self._P, self._q_template.copy(), self._A, self._l_template.copy(), self._u_template.copy(),
+            verbose=False, eps_abs=st.lmpc_tol, eps_rel=st.lmpc_tol, max_iter=st.lmpc_max_iter,
+            polishing=True, warm_starting=True, adaptive_rho=True,
+        )
+        self._nominal: np.ndarray | None = None  # optimal inputs of the last successful solve
+        self._warm: tuple[np.ndarray, np.ndarray] | None = None  # its primal, dual solution
+        #: The linearisation of the last sample: xbar_0..xbar_N, ubar, A_k, B_k.
+        self.last_linearisation: dict[str, np.ndarray] = {}
+
+    # -- constant structure ----------------------------------------------------------------
+    def _cost_matrix(self) -> sp.csc_matrix:
+        """Upper triangle of P (scaled): 2*Q_x on x_1..x_{N-1}, 2*Q_u on the input
+        differences (u_{-1} is data), 2*rho_2 on the slacks (OSQP minimises 1/2 v'Pv)."""
+        N, st = self.N, self.settings
+        iu, ix, isl = self._iu, self._ix, self._isl
+        P = sp.lil_matrix((VARIABLES_PER_STAGE * N,) * 2)
+        for k in range(N):
+            if k + 1 <= N - 1:
+                P[ix[k], ix[k]] += 2.0 * st.Q_x
+            P[isl[k], isl[k]] += 2.0 * st.rho_2
+            P[iu[k], iu[k]] += 2.0 * st.Q_u
+            if k >= 1:
+                P[iu[k - 1], iu[k - 1]] += 2.0 * st.Q_u
+                P[iu[k], iu[k - 1]] -= 2.0 * st.Q_u
+                P[iu[k - 1], iu[k]] -= 2.0 * st.Q_u
+        D = sp.diags(self._scale)
+        return sp.triu((D @ P.tocsc() @ D).tocsc(), format="csc")
+
+    def _constraint_matrix(self) -> tuple[sp.csc_matrix, np.ndarray, np.ndarray]:
+        """A (scaled) with its fixed sparsity, and the indices into ``A.data`` of the
+        entries -A_k (k = 1..N-1, column of x_k) and -B_k*q_span (k = 0..N-1, column of
+        u_k) of the dynamics rows. The placeholders are non-zero, so that no entry is
+        dropped from the structure whatever A_k, B_k become."""
+        N = self.N
+        iu, ix, isl = self._iu, self._ix, self._isl
+        rows, cols, vals, tags = [], [], [], []  # tag: 0 constant, k+1 for A_k, -(k+1) for B_k
+
+        def entry(r: int, c: int, v: float, tag: int = 0) -> None:
+            rows.append(r)
+            cols.append(c)
+            vals.append(v)
+            tags.append(tag)
+
+        for k in range(N):
+            r = ROWS_PER_STAGE * k
+            entry(r, ix[k], 1.0)
+            entry(r, iu[k], -self._q_span, -(k + 1))
+            if k >= 1:
+                entry(r, ix[k - 1], -1.0, k)
+            entry(r + 1, iu[k], self._q_span)
+            if k >= 1:
+                entry(r + 1, iu[k - 1], -self._q_span)
+            entry(r + 2, ix[k], 1.0)
+            entry(r + 2, isl[k], 1.0)
+            entry(r + 3, ix[k], 1.0)
+            entry(r + 3, isl[k], -1.0)
+            entry(r + 4, iu[k], self._q_span)
+            entry(r + 5, isl[k], 1.0)
+        shape = (ROWS_PER_STAGE * N, VARIABLES_PER_STAGE * N)
+        A = sp.csc_matrix((vals, (rows, cols)), shape=shape)
+        # The position in A.data of each triplet: the same triplets with values 1..nnz.
+        order = sp.csc_matrix((np.arange(1, len(vals) + 1, dtype=float), (rows, cols)), shape=shape)
+        if A.nnz != len(vals) or not np.array_equal(A.indices, order.indices):
+            raise RuntimeError("LTV QP: duplicate entries in the constraint matrix")
+        position = np.empty(len(vals), dtype=int)
+        position[order.data.astype(int) - 1] = np.arange(len(vals))
+        tags_arr = np.array(tags)
+        iA = np.array([position[np.flatnonzero(tags_arr == k)[0]] for k in range(1, N)], dtype=int)
+        iB = np.array([position[np.flatnonzero(tags_arr == -(k + 1))[0]] for k in range(N)], dtype=int)
+        return A, iA, iB
+
+    def _templates(self) -> None:
+        """The constant parts of q, l, u."""
+        N, st, p, inf = self.N, self.settings, self.params, np.inf
+        q = np.zeros(VARIABLES_PER_STAGE * N)
+        q[self._isl] = st.rho_1
+        self._q_template = q * self._scale
+        self._q_ref_gain = -2.0 * st.Q_x  # times r_k, on x_k (k = 1..N-1)
+        self._q_rate_gain = -2.0 * st.Q_u * self._q_span  # times u_{-1}, on u_0
+        self._l_template = np.tile([0.0, st.dq_min, st.h_min, -inf, p.q_min, 0.0], N)
+        self._u_template = np.tile([0.0, st.dq_max, inf, st.h_max, p.q_max, inf], N)
+        self._dyn_rows = np.arange(0, ROWS_PER_STAGE * N, ROWS_PER_STAGE)
+
+    # -- per sample ------------------------------------------------------------------------
+    def predict(self, x0: float, inputs: np.ndarray, d: float) -> np.ndarray:
+        levels = [x0]
+        for u_k in inputs:
+            levels.append(float(euler_step(levels[-1], float(u_k), d, self.params)))
+        return np.array(levels)
+
+    def _reset_solver(self) -> None:
+        self._nominal = None
+        self._warm = None
+        self._solver.warm_start(x=np.zeros(self._A.shape[1]), y=np.zeros(self._A.shape[0]))
+
+    def nominal_inputs(self, u_prev: float) -> np.ndarray:
+        """ubar of this sample: the last optimal inputs shifted by one sample, or u_{-1} held."""
+        if self._nominal is None:
+            return np.full(self.N, u_prev)
+        return np.append(self._nominal[1:], self._nominal[-1])
+
+    def linearise(self, x0: float, ubar: np.ndarray, d: float) -> dict[str, np.ndarray]:
+        """xbar_0..xbar_N, A_0..A_{N-1}, B_0..B_{N-1} along ``ubar`` from ``x0`` with ``d``."""
+        out = self._packed_linearisation(np.concatenate(([x0], ubar, [d]))).full().ravel()
+        xbar, A, B = out[: self.N], out[self.N: 2 * self.N], out[2 * self.N:]
+        return {"xbar": np.concatenate(([x0], xbar)), "ubar": np.asarray(ubar, dtype=float), "A": A, "B": B}
+
+    def constraint_matrix(self) -> sp.csc_matrix:
+        """The QP's constraint matrix of the last sample, unscaled (inputs in m^3/s)."""
+        A = self._A.copy()
+        return (A @ sp.diags(1.0 / self._scale)).tocsc()
+
+    def _qp_data(self, x0: float, u_prev: float, r: np.ndarray, lin: dict[str, np.ndarray]) -> tuple[np.ndarray, ...]:
+        """Ax (the scaled values of A), q, l, u of this sample."""
+        xbar, ubar, A_k, B_k = lin["xbar"], lin["ubar"], lin["A"], lin["B"]
+        f = xbar[1:]
+        c = f - A_k * xbar[:-1] - B_k * ubar
+        c[0] += A_k[0] * x0  # x_0 = xbar_0 is data: c_0 = f_0 - B_0*ubar_0
+        Ax = self._A.data.copy()
+        Ax[self._iA] = -A_k[1:]
+        Ax[self._iB] = -B_k * self._q_span
+        q = self._q_template.copy()
+        q[self._ix[: self.N - 1]] = self._q_ref_gain * r[1:]
+        q[self._iu[0]] = self._q_rate_gain * u_prev
+        l, u = self._l_template.copy(), self._u_template.copy()
+        l[self._dyn_rows] = u[self._dyn_rows] = c
+        l[1] += u_prev
+        u[1] += u_prev
+        return Ax, q, l, u
+
+    def _cost_constant(self, x0: float, u_prev: float, r: np.ndarray) -> float:
+        """The terms of the cost that do not depend on v: Q_x*(x_0 - r_0)^2,
+        Q_x*r_k^2 (k = 1..N-1), Q_u*u_{-1}^2."""
+        st = self.settings
+        return float(st.Q_x * ((x0 - r[0]) ** 2 + np.sum(r[1:] ** 2)) + st.Q_u * u_prev ** 2)
+
+    def _shift_warm_start(self) -> None:
+        if self._warm is None:
+            return
+        x, y = self._warm
+        self._solver.warm_start(x=np.concatenate((x[VARIABLES_PER_STAGE:], x[-VARIABLES_PER_STAGE:])),
+                                y=np.concatenate((y[ROWS_PER_STAGE:], y[-ROWS_PER_STAGE:])))
+
+    def _solve(self, x0: float, u_prev: float, d: float, r: np.ndarray) -> MPCSolution | None:
+        start = time.perf_counter()
+        lin = self.linearise(x0, self.nominal_inputs(u_prev), d)
+        self.last_linearisation = lin
+        Ax, q, l, u = self._qp_data(x0, u_prev, r, lin)
+        if not (np.all(np.isfinite(Ax)) and np.all(np.isfinite(l[self._dyn_rows]))):
+            return MPCSolution(u=u_prev, success=False, status="failed", solver_status="non-finite linearisation",
+                               iterations=0, cost=float("nan"), solve_time=time.perf_counter() - start,
+                               levels=np.array([]), inputs=np.array([]))
+        self._A.data[:] = Ax
+        self._solver.update(Ax=Ax, q=q, l=l, u=u)
+        self._shift_warm_start()
+        res = self._solver.solve(raise_error=False)
+        solve_time = time.perf_counter() - start
+        info = dict(solver_status=str(res.info.status), iterations=int(res.info.iter), solve_time=solve_time)
+        v = None if res.x is None else np.asarray(res.x, dtype=float) * self._scale
+        if res.info.status_val != osqp.SolverStatus.OSQP_SOLVED or v is None or not np.all(np.isfinite(v)):
+            return MPCSolution(u=u_prev, success=False, status="failed", cost=float("nan"),
+                               levels=np.array([]), inputs=np.array([]), **info)
+        inputs = v[self._iu]
+        self._nominal = np.clip(inputs, self.params.q_min, self.params.q_max)
+        self._warm = (np.asarray(res.x, dtype=float).copy(), np.asarray(res.y, dtype=float).copy())
+        levels = np.concatenate(([x0], v[self._ix]))
+        cost = float(res.info.obj_val) + self._cost_constant(x0, u_prev, r)
+        return self._result(inputs, levels, u_prev, success=True, status="optimal", cost=cost, **info)
