@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from tank_mpc.base import RecedingHorizonController
 from tank_mpc.lmpc import LMPC
+from tank_mpc.ltv import LTVMPC
 from tank_mpc.nmpc import NMPC
 from tank_mpc.settings import MPCSettings
 from tank_plant.model import TankParameters
@@ -14,6 +15,7 @@ from tank_plant.modes import MODES, design_model
 BUILDERS = {
     "nmpc": lambda params, settings, nmpc_solver: NMPC(params, settings, solver=nmpc_solver),
     "lmpc": lambda params, settings, nmpc_solver: LMPC(params, settings),
+    "ltv": lambda params, settings, nmpc_solver: LTVMPC(params, settings),
 }
 
 

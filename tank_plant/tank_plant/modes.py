@@ -16,6 +16,7 @@ DESIGN_MODELS = ("nonlinear", "linear")
 MODE_DESIGN_MODEL = {
     "nmpc": "nonlinear",  # nonlinear MPC on the Euler model (CasADi)
     "lmpc": "linear",  # linear MPC on the linearisation at h_L (OSQP)
+    "ltv": "nonlinear",  # successive linearisation of the Euler model along the last plan (OSQP), SPEC 7
 }
 MODES = tuple(MODE_DESIGN_MODEL)
 

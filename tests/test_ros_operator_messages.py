@@ -1,0 +1,59 @@
+"""What a person running the stack by hand reads: the plant's log while it waits for its
+first command and when its fail-safe engages and releases; the run script's progress
+lines in real time (sim time, one line per sample, no NaN)."""
+from __future__ import annotations
+
+import re
+import sys
+
+import pytest
+import yaml
+from std_msgs.msg import Float64
+
+from ros_harness import NodeProcess, RosClient, start_node, wait_for
+from tank_plant.ros.names import DATA_QOS
+
+pytestmark = pytest.mark.ros
+
+FAST = {"sample_time": 0.2}  # s: a fast real-time loop, so the test takes seconds
+
+
+def test_plant_logs_waiting_failsafe_engaged_and_released(ros_env, tmp_path, stop_at_teardown):
+    plant = start_node("plant", "tank_plant.plant_node", ros_env, tmp_path,
+                       params={"clock_mode": "realtime", "command_timeout": 0.5, **FAST})
+    stop_at_teardown.append(plant)
+    wait_for(lambda: "fail-safe engaged" in plant.output(), 30, "the plant's fail-safe log")
+    client = RosClient(ros_env, "commander")
+    try:
+        publisher = client.node.create_publisher(Float64, "/tank/inlet_flow", DATA_QOS)
+        client.spin_until(lambda: publisher.get_subscription_count() > 0, 30, "the plant's subscription")
+        publisher.publish(Float64(data=0.05))
+        wait_for(lambda: "fail-safe released" in plant.output(), 10, "the plant's release log")
+    finally:
+        client.close()
+    plant.stop()
+    log = plant.output()
+    waiting = re.findall(r"\[WARN\].*waiting for the first command on /tank/inlet_flow", log)
+    assert len(waiting) >= 1
+    assert re.search(r"\[WARN\].*fail-safe engaged at t = [0-9.]+ s: no valid command on /tank/inlet_flow for 0.5 s", log)
+    assert re.search(r"\[WARN\].*fail-safe released at t = [0-9.]+ s: valid command received, valve at 0.05", log)
+    assert log.index("waiting for the first command") < log.index("fail-safe engaged") < log.index("fail-safe released")
+
+
+def test_realtime_progress_one_line_per_sample_in_sim_time(ros_env, tmp_path):
+    params = tmp_path / "fast.yaml"
+    params.write_text(yaml.safe_dump({"/**": {"ros__parameters": FAST}}))
+    run = NodeProcess([sys.executable, "-m", "tank_bringup_scripts.run", "--clock", "realtime", "--duration", "3",
+                       "--params-file", str(params), "--domain-id", ros_env["ROS_DOMAIN_ID"]],
+                      ros_env, tmp_path / "run.log", capture=True)
+    try:
+        assert run.wait(120) == 0, run.output()[-3000:]
+    finally:
+        run.stop()
+    lines = [line for line in run.lines if line.strip().startswith("t =")]
+    assert lines, run.output()[-3000:]
+    assert not any("nan" in line.lower() for line in lines), lines
+    times = [float(re.match(r"\s*t =\s*([0-9.]+) /", line).group(1)) for line in lines]
+    assert times == sorted(set(times)), times  # one line per sample, in order
+    assert all(abs(t / 0.2 - round(t / 0.2)) < 1e-6 for t in times), times  # sim time t_k, not the wall clock
+    assert times[-1] < 3.0 and len(times) >= 10, times
