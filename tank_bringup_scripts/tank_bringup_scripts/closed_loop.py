@@ -21,12 +21,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tank_bringup_scripts.scenario import Scenario
-from tank_estimator.filters import EstimatorTuning, make_filter
+from tank_estimator.estimators import make_estimators
+from tank_estimator.filters import EstimatorTuning
+from tank_estimator.mhe import MHESettings
 from tank_estimator.pairing import SamplePairing
 from tank_mpc.settings import MPCSettings
 from tank_mpc.supervisor import ControllerSupervisor
 from tank_plant.model import TankParameters
-from tank_plant.modes import DESIGN_MODELS, MODES
+from tank_plant.modes import MODES
 from tank_plant.process import PlantProcess, ValveSettings, load_valve_settings
 
 CSV_COLUMNS = ("t_s", "reference_m", "level_m", "level_estimate_m", "disturbance_estimate_m3s",
@@ -80,14 +82,17 @@ def run_closed_loop(
     tuning: EstimatorTuning,
     nmpc_solver: str = "sqp",
     valve: ValveSettings | None = None,
+    estimator: str = "ekf",
+    mhe: MHESettings | None = None,
 ) -> ClosedLoopResult:
     """Run ``scenario`` with the controller ``mode`` (one of :data:`tank_plant.modes.MODES`);
-    ``valve`` defaults to the plant's config/plant.yaml, its initial flow to the scenario's."""
+    ``valve`` defaults to the plant's config/plant.yaml, its initial flow to the scenario's;
+    ``estimator`` (ekf | mhe) estimates for the nonlinear design model."""
     valve = load_valve_settings() if valve is None else valve
     valve = ValveSettings(scenario.initial_flow, valve.command_timeout, valve.failsafe_flow)
     plant = PlantProcess(params, scenario.initial_level, valve, disturbance=scenario.disturbance_at,
                          noise_std=scenario.noise_std, seed=scenario.seed)
-    pairing = SamplePairing(params, {m: make_filter(m, params, tuning) for m in DESIGN_MODELS})
+    pairing = SamplePairing(params, make_estimators(params, tuning, estimator, mhe))
     supervisor = ControllerSupervisor(params, settings, mode, nmpc_solver)
     supervisor.set_reference(scenario.reference)
     n = scenario.samples(params)

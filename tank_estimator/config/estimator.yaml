@@ -3,6 +3,13 @@
 /**:
   ros__parameters:
     estimator:
+      method: ekf                          # estimator of the nonlinear design model: ekf | mhe (read-only)
+      mhe:                                 # moving-horizon estimator (SPEC section 7), with method: mhe
+        window: 10                         # M [samples]: the last M + 1 measurements
+        disturbance_max: 0.0               # |d| <= d_max [m^3/s]; 0: the tank's q_max
+        arrival_cost: filter               # filter (EKF prediction and covariance) | smoothed
+        max_iterations: 100                # IPOPT
+        tolerance: 1.0e-10                 # IPOPT
       process_noise_level: 1.0e-6          # Q_w[0,0] [m^2]
       process_noise_disturbance: 1.0e-4    # Q_w[1,1] [(m^3/s)^2]
       measurement_noise: 1.0e-4            # R [m^2]

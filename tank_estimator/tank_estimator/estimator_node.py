@@ -31,10 +31,12 @@ from rclpy.time import Time
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String
 
-from tank_estimator.filters import EstimatorTuning, make_filter
+from tank_estimator.estimators import ESTIMATOR_METHODS, make_estimators
+from tank_estimator.filters import EstimatorTuning
+from tank_estimator.mhe import MHESettings
 from tank_estimator.pairing import PairingResult, SamplePairing
 from tank_plant.estimate import StateEstimate
-from tank_plant.modes import DESIGN_MODELS, design_model
+from tank_plant.modes import design_model
 from tank_plant.params import package_config, read_parameter_files
 from tank_plant.ros.diagnostics import diagnostic_array, diagnostic_status
 from tank_plant.ros.graph import publishers_matched
@@ -46,7 +48,10 @@ from tank_plant.ros.runner import run_node
 #: How often a measurement's wait for its applied flow is checked [wall s].
 INPUT_WAIT_PERIOD = 0.01
 
-ESTIMATOR_SPECS = [*EstimatorTuning.table().values(),
+ESTIMATOR_SPECS = [
+    Setting("estimator.method", "estimator of the nonlinear design model: ekf | mhe", kind=str,
+            choices=ESTIMATOR_METHODS, read_only=True),
+    *EstimatorTuning.table().values(), *MHESettings.table().values(),
     Setting("measurement_margin", "measured levels outside [-margin, h_max + margin] are rejected", "m",
             minimum=0.0, maximum=1.0),
     Setting("stale_after", "no good measurement for this long -> estimate stale", "s", minimum=1e-3),
@@ -64,8 +69,9 @@ class EstimatorNode(Node):
         defaults = read_parameter_files([package_config("tank_estimator", "estimator.yaml")])
         self.values = declare_parameters(self, ESTIMATOR_SPECS, defaults)
         self.tuning = EstimatorTuning.from_mapping(self.values, source="estimator parameters")
-        self.pairing = SamplePairing(self.params, {m: make_filter(m, self.params, self.tuning) for m in DESIGN_MODELS},
-                                     self.values["measurement_margin"])
+        estimators = make_estimators(self.params, self.tuning, self.values["estimator.method"],
+                                     MHESettings.from_mapping(self.values, source="estimator parameters"))
+        self.pairing = SamplePairing(self.params, estimators, self.values["measurement_margin"])
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self.pub_estimate = self.create_publisher(JointState, Topics.STATE_ESTIMATE, DATA_QOS)
@@ -82,7 +88,8 @@ class EstimatorNode(Node):
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(INPUT_WAIT_PERIOD, self._on_wait_timer, clock=steady)
         self.create_timer(1.0, self._publish_diagnostics, clock=steady)
-        self.get_logger().info("estimator ready: EKF (nonlinear) and KF (linear) on (level, disturbance)")
+        self.get_logger().info(f"estimator ready: {self.values['estimator.method'].upper()} (nonlinear) and KF (linear) "
+                               "on (level, disturbance)")
 
     # -- parameters ------------------------------------------------------------------
     def _on_set_parameters(self, parameters: list[Parameter]):

@@ -42,22 +42,15 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import casadi as ca
 import numpy as np
 
 from tank_estimator.filters import EstimatorTuning, ExtendedKalmanFilter
 from tank_plant.model import DESIGN_LEVEL_FLOOR, TankParameters, euler_step
-from tank_plant.params import require
+from tank_plant.table import SettingsTable, setting
 
-SETTING_NAMES = {
-    "window": ("estimator.mhe.window", int),
-    "d_max": ("estimator.mhe.disturbance_max", float),
-    "arrival": ("estimator.mhe.arrival_cost", str),
-    "max_iter": ("estimator.mhe.max_iterations", int),
-    "tol": ("estimator.mhe.tolerance", float),
-}
 ARRIVAL_COSTS = ("filter", "smoothed")
 #: The largest window the settings accept [samples].
 MAX_WINDOW = 200
@@ -66,50 +59,29 @@ STAGE, ROWS = 4, 2
 
 
 @dataclass(frozen=True)
-class MHESettings:
+class MHESettings(SettingsTable):
     """``window`` M [samples]: the window holds the last M + 1 measurements;
-    ``d_max`` [m^3/s]: |d| <= d_max (None: the tank's q_max, what the valve can make up);
+    ``d_max`` [m^3/s]: |d| <= d_max (0: the tank's q_max, what the valve can make up);
     ``arrival``: "filter" (the EKF's prediction and covariance) or "smoothed" (the last
     window's estimate with the EKF's covariance); ``max_iter``, ``tol``: IPOPT's limits."""
 
-    window: int = 10
-    d_max: float | None = None
-    arrival: str = "filter"
-    max_iter: int = 100
-    tol: float = 1e-10
+    window: int = setting("estimator.mhe.window", "MHE window M (the last M + 1 measurements)", "samples",
+                          kind=int, minimum=1, maximum=MAX_WINDOW, read_only=True, default=10)
+    d_max: float = setting("estimator.mhe.disturbance_max", "MHE bound |d| <= d_max; 0: the tank's q_max",
+                           "m^3/s", minimum=0.0, read_only=True, default=0.0)
+    arrival: str = setting("estimator.mhe.arrival_cost", "MHE arrival cost: filter | smoothed", kind=str,
+                           choices=ARRIVAL_COSTS, read_only=True, default="filter")
+    max_iter: int = setting("estimator.mhe.max_iterations", "MHE (IPOPT) iteration limit", kind=int, minimum=1,
+                            read_only=True, default=100)
+    tol: float = setting("estimator.mhe.tolerance", "MHE (IPOPT) tolerance", minimum=0.0, open_minimum=True,
+                         maximum=1.0, read_only=True, default=1e-10)
 
     def __post_init__(self) -> None:
-        name = SETTING_NAMES["window"][0]
-        if isinstance(self.window, bool) or not isinstance(self.window, int) or not 1 <= self.window <= MAX_WINDOW:
-            raise ValueError(f"{name} must be an integer in [1, {MAX_WINDOW}], got {self.window!r}")
-        if self.d_max is not None:
-            name = SETTING_NAMES["d_max"][0]
-            if (isinstance(self.d_max, bool) or not isinstance(self.d_max, (int, float))
-                    or not math.isfinite(self.d_max) or self.d_max <= 0.0):
-                raise ValueError(f"{name} must be a finite number > 0, got {self.d_max!r}")
-        if self.arrival not in ARRIVAL_COSTS:
-            raise ValueError(f"{SETTING_NAMES['arrival'][0]} must be one of {ARRIVAL_COSTS}, got {self.arrival!r}")
-        name = SETTING_NAMES["max_iter"][0]
-        if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, int) or self.max_iter < 1:
-            raise ValueError(f"{name} must be an integer >= 1, got {self.max_iter!r}")
-        name = SETTING_NAMES["tol"][0]
-        if (isinstance(self.tol, bool) or not isinstance(self.tol, (int, float)) or not math.isfinite(self.tol)
-                or not 0.0 < self.tol < 1.0):
-            raise ValueError(f"{name} must lie in (0, 1), got {self.tol!r}")
+        self.check_table()
 
     def disturbance_bound(self, params: TankParameters) -> float:
         """d_max [m^3/s]: the given one, else q_max."""
-        return params.q_max if self.d_max is None else float(self.d_max)
-
-    @classmethod
-    def from_mapping(cls, values: Mapping[str, Any], source: str = "parameters") -> "MHESettings":
-        """From flattened parameter names; a missing name keeps its default."""
-        return cls(**{attr: require(values, name, kind, source)
-                      for attr, (name, kind) in SETTING_NAMES.items() if name in values})
-
-    def to_mapping(self) -> dict[str, Any]:
-        return {name: getattr(self, attr) for attr, (name, _) in SETTING_NAMES.items()
-                if getattr(self, attr) is not None}
+        return params.q_max if self.d_max == 0.0 else float(self.d_max)
 
 
 def _transition(params: TankParameters) -> ca.Function:
