@@ -42,7 +42,7 @@ OUT_OF_RANGE = {
     "estimator": [
         ("stale_after", 0.0, "out of range"), ("stale_after", -1.0, "out of range"),
         ("input_wait", 11.0, "out of range"), ("input_wait", math.nan, "out of range"),
-        ("estimator.measurement_noise", 0.0, "out of range"),
+        ("estimator.measurement_noise", 0.0, "estimator.measurement_noise must be > 0"),
         ("estimator.process_noise_level", -1e-6, "out of range"),
         ("estimator.process_noise_disturbance", math.inf, "out of range"),
         ("measurement_margin", 1.5, "out of range"),

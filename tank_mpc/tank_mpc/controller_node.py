@@ -85,7 +85,7 @@ CONTROLLER_SPECS = [
     Setting("nmpc.solver", "NMPC solver: sqp (SQP + qpOASES, fastest for N <= 20) | fatrop (structure-exploiting, for long horizons) | ipopt", read_only=True, choices=SOLVERS, kind=str),
     Setting("estimate_timeout", "an estimate older than this is stale [s]", minimum=1e-3),
     Setting("estimate_wait", "wall seconds a sample waits for its estimate", minimum=0.0, maximum=60.0),
-] + [Setting(name, _DESCRIPTIONS[attr], *_RANGES.get(attr, (None, None))) for attr, (name, _) in SETTING_NAMES.items()]
+] + [Setting(name, _DESCRIPTIONS[attr], minimum=_RANGES.get(attr, (None, None))[0], maximum=_RANGES.get(attr, (None, None))[1]) for attr, (name, _) in SETTING_NAMES.items()]
 
 
 class ControllerNode(Node):
