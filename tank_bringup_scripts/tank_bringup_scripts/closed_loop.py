@@ -84,13 +84,19 @@ def run_closed_loop(
     valve: ValveSettings | None = None,
     estimator: str = "ekf",
     mhe: MHESettings | None = None,
+    plant_params: TankParameters | None = None,
 ) -> ClosedLoopResult:
     """Run ``scenario`` with the controller ``mode`` (one of :data:`tank_plant.modes.MODES`);
     ``valve`` defaults to the plant's config/plant.yaml, its initial flow to the scenario's;
-    ``estimator`` (ekf | mhe) estimates for the nonlinear design model."""
+    ``estimator`` (ekf | mhe) estimates for the nonlinear design model. The controller and
+    the estimators use the design model ``params``; the plant is simulated with
+    ``plant_params`` (default: ``params``; other values: plant-model mismatch)."""
+    plant_params = params if plant_params is None else plant_params
+    if plant_params.T_s != params.T_s:
+        raise ValueError(f"the plant's sample time must be the design model's ({params.T_s} s), got {plant_params.T_s}")
     valve = load_valve_settings() if valve is None else valve
     valve = ValveSettings(scenario.initial_flow, valve.command_timeout, valve.failsafe_flow)
-    plant = PlantProcess(params, scenario.initial_level, valve, disturbance=scenario.disturbance_at,
+    plant = PlantProcess(plant_params, scenario.initial_level, valve, disturbance=scenario.disturbance_at,
                          noise_std=scenario.noise_std, seed=scenario.seed)
     pairing = SamplePairing(params, make_estimators(params, tuning, estimator, mhe))
     supervisor = ControllerSupervisor(params, settings, mode, nmpc_solver)
