@@ -74,7 +74,8 @@ READ_ONLY = {
     "estimator": [("sample_time", 0.0), ("tank.inlet_flow_min", 0.2), ("tank.linearisation_level", -1.0),
                   ("estimator.initial_covariance_level", 1.0)],
     "plant": [("sample_time", -1.0), ("tank.inlet_flow_min", 0.2), ("clock_mode", "lockstep"),
-              ("initial_level", 1.0), ("noise_std", 0.1), ("stop_time", 10.0)],
+              ("initial_level", 1.0), ("noise_std", 0.1), ("stop_time", 10.0),
+              ("disturbance_profile.times", [5.0]), ("disturbance_profile.values", [0.01])],
 }
 
 
@@ -227,6 +228,8 @@ BAD_FILES = [
     ("plant", {"command_timeout": -1.0}, "command_timeout"),
     ("plant", {"clock_mode": "fast"}, "clock_mode"),
     ("plant", {"initial_level": 3.0}, "initial_level"),
+    ("plant", {"disturbance_profile": {"times": [10.0, 5.0], "values": [0.01, 0.0]}}, "disturbance_profile.times"),
+    ("plant", {"disturbance_profile": {"times": [10.0], "values": [0.01, 0.0]}}, "same length"),
 ]
 
 

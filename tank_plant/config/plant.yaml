@@ -8,6 +8,9 @@
     initial_flow: -1.0            # inlet flow before the first command [m^3/s]; < 0: steady state k_v*sqrt(h(0))
     disturbance: 0.0              # unmeasured inlet-flow disturbance [m^3/s] ...
     disturbance_start: 0.0        # ... from this sim time on [s]
+    disturbance_profile:          # plus a piecewise-constant disturbance [m^3/s] (read-only):
+      times: [0.0]                #   breakpoints [s], strictly increasing
+      values: [0.0]               #   values[i] from times[i] on (0 before times[0])
     noise_std: 0.0                # measurement noise [m]
     seed: 0                       # of the measurement noise
     command_timeout: 6.0          # no command for this long [s] -> valve to failsafe_flow

@@ -43,6 +43,7 @@ from tank_plant.ros.parameters import (
 )
 from tank_plant.table import Setting
 from tank_plant.ros.runner import run_node
+from tank_plant.simulator import DisturbanceProfile
 
 CLOCK_MODES = ("realtime", "accelerated", "lockstep")
 #: While waiting for a command in lockstep, /clock is published again this often
@@ -62,6 +63,9 @@ PLANT_SPECS = [
     Setting("initial_flow", "inlet flow before the first command [m^3/s]; < 0: steady state of h(0)", read_only=True),
     Setting("disturbance", "unmeasured inlet-flow disturbance [m^3/s]", minimum=-1.0, maximum=1.0),
     Setting("disturbance_start", "sim time the disturbance starts [s]", minimum=0.0),
+    Setting("disturbance_profile.times", "breakpoints [s] of a piecewise-constant inlet-flow disturbance added to "
+            "the one above (strictly increasing)", kind=list, read_only=True),
+    Setting("disturbance_profile.values", "its values [m^3/s], each from its breakpoint on", kind=list, read_only=True),
     Setting("noise_std", "measurement noise standard deviation [m]", minimum=0.0, maximum=1.0, read_only=True),
     Setting("seed", "seed of the measurement noise", minimum=0, read_only=True),
     Setting("command_timeout", "no valid command for this long [s] -> fail-safe flow", minimum=1e-3),
@@ -88,6 +92,11 @@ class PlantNode(Node):
         self.mode = values["clock_mode"]
         self.sample_period = Duration(seconds=self.params.T_s)
         self._disturbance = (values["disturbance"], values["disturbance_start"])
+        try:
+            self._disturbance_profile = DisturbanceProfile.from_lists(values["disturbance_profile.times"],
+                                                                      values["disturbance_profile.values"])
+        except ValueError as exc:
+            raise ValueError(f"parameters 'disturbance_profile.times' and 'disturbance_profile.values': {exc}") from None
         valve = ValveSettings.from_mapping(values, source="plant parameters")
         self.process = PlantProcess(self.params, values["initial_level"], valve, disturbance=self._disturbance_at,
                                     noise_std=values["noise_std"], seed=values["seed"])
@@ -153,7 +162,7 @@ class PlantNode(Node):
 
     def _disturbance_at(self, t: float) -> float:
         d, start = self._disturbance
-        return d if t >= start else 0.0
+        return (d if t >= start else 0.0) + self._disturbance_profile(t)
 
     # -- time ------------------------------------------------------------------------
     @property

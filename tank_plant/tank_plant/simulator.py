@@ -10,14 +10,15 @@ never with the Euler formula of the design model. Physical limits:
   q_in + d >= k_v*sqrt(h_max).
 
 An optional unmeasured inlet-flow disturbance ``d(t)`` [m^3/s] (constant or a
-function of time) adds to the inflow, and optional Gaussian measurement noise
+function of time, e.g. a piecewise-constant :class:`DisturbanceProfile`) adds to the inflow, and optional Gaussian measurement noise
 with standard deviation ``noise_std`` [m] (seeded) is added to the measured level,
 which a level sensor reports within its range [0, h_max].
 """
 from __future__ import annotations
 
+import bisect
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,6 +27,38 @@ from scipy.integrate import solve_ivp
 from tank_plant.model import TankParameters, level_rate
 
 Disturbance = float | Callable[[float], float]
+
+
+@dataclass(frozen=True)
+class DisturbanceProfile:
+    """A piecewise-constant inflow disturbance: d(t) = ``values[i]`` [m^3/s] for
+    ``times[i]`` <= t < ``times[i+1]`` (the last value holds on), d(t) = 0 before
+    ``times[0]`` [s]. ``times`` strictly increasing and >= 0; no entries: d = 0."""
+
+    times: tuple[float, ...] = ()
+    values: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        times, values = tuple(float(t) for t in self.times), tuple(float(v) for v in self.values)
+        if len(times) != len(values):
+            raise ValueError(f"disturbance profile: times and values must have the same length, "
+                             f"got {len(times)} and {len(values)}")
+        if not all(math.isfinite(t) and t >= 0.0 for t in times):
+            raise ValueError(f"disturbance profile: times must be finite and >= 0 s, got {list(times)}")
+        if any(b <= a for a, b in zip(times, times[1:])):
+            raise ValueError(f"disturbance profile: times must be strictly increasing, got {list(times)}")
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError(f"disturbance profile: values must be finite, got {list(values)}")
+        object.__setattr__(self, "times", times)
+        object.__setattr__(self, "values", values)
+
+    @classmethod
+    def from_lists(cls, times: Sequence[float], values: Sequence[float]) -> "DisturbanceProfile":
+        return cls(tuple(times), tuple(values))
+
+    def __call__(self, t: float) -> float:
+        i = bisect.bisect_right(self.times, t)
+        return self.values[i - 1] if i > 0 else 0.0
 
 
 @dataclass(frozen=True)
