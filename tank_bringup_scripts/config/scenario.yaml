@@ -9,5 +9,9 @@
       duration: 400.0                    # [s]
       disturbance: 0.0                   # unmeasured inlet-flow disturbance [m^3/s] ...
       disturbance_start: 0.0             # ... from this time on [s]
+      disturbance_profile:               # plus a piecewise-constant disturbance [m^3/s]:
+        times: [0.0]                     #   breakpoints [s], strictly increasing
+        values: [0.0]                    #   values[i] from times[i] on (0 before times[0])
       noise_std: 0.0                     # measurement noise [m]
       seed: 0
+      plant_parameters: ""               # tank.* parameter file of the plant only ("": the design model)

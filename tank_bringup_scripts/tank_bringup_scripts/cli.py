@@ -4,12 +4,17 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass
 
-from tank_bringup_scripts.scenario import Scenario, load_scenario
+from tank_bringup_scripts.scenario import Scenario, load_scenario, scenario_files, scenario_names
+from tank_estimator.estimators import ESTIMATOR_METHODS
 from tank_estimator.filters import EstimatorTuning, load_estimator_tuning
+from tank_estimator.mhe import MHESettings
 from tank_mpc.reference import ReferenceProfile
 from tank_mpc.settings import MPCSettings, load_mpc_settings
 from tank_plant.model import TankParameters, default_tank_file, load_tank_parameters
-from tank_plant.params import package_config
+from tank_plant.params import ParameterFileError, package_config, read_parameter_file, read_parameter_files, require
+
+#: The only parameters a plant parameter file may set: the tank's physics (not its sampling).
+PLANT_PARAMETER_PREFIX = "tank."
 
 
 @dataclass(frozen=True)
@@ -18,11 +23,24 @@ class Configuration:
     settings: MPCSettings
     tuning: EstimatorTuning
     scenario: Scenario
+    #: The plant's tank (the design model ``params`` unless a plant parameter file is given) and that file.
+    plant_params: TankParameters
+    plant_files: list[str]
+    #: ``estimator.method`` (``--estimator``, else the estimator files') and the MHE's settings.
+    estimator: str
+    mhe: MHESettings
 
 
 def add_configuration_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scenario", choices=["paper"], default="paper",
-                        help="built-in scenario (config/scenario.yaml of tank_bringup_scripts)")
+    parser.add_argument("--scenario", choices=scenario_names(), default="paper",
+                        help="scenario of the library (config/scenarios/NAME.yaml of tank_bringup_scripts, "
+                             "over config/scenario.yaml, the paper's)")
+    parser.add_argument("--estimator", choices=ESTIMATOR_METHODS,
+                        help="estimator of the nonlinear design model (default: estimator.method of the estimator's "
+                             "parameter files, ekf)")
+    parser.add_argument("--plant-params-file", metavar="YAML",
+                        help="tank.* parameters of the plant only (plant-model mismatch): the controller and the "
+                             "estimator keep the design model; overrides the scenario's plant")
     parser.add_argument("--params-file", action="append", default=[], metavar="YAML",
                         help="extra ROS parameter file(s) overriding the packages' defaults (tank, controller, "
                              "estimator and scenario parameters alike); may be repeated")
@@ -51,24 +69,39 @@ def parse_configuration(parser: argparse.ArgumentParser, argv: list[str] | None)
         parser.error(str(exc))
 
 
-def configuration_files(extra: list[str]) -> dict[str, list[str]]:
+def configuration_files(extra: list[str], scenario: str = "paper") -> dict[str, list[str]]:
+    """The parameter files of each part, in the order they apply: the package's, the
+    library scenario's, then ``extra``."""
     return {
         "tank": [default_tank_file(), *extra],
         "controller": [str(package_config("tank_mpc", "controller.yaml")), *extra],
         "estimator": [str(package_config("tank_estimator", "estimator.yaml")), *extra],
-        "scenario": [str(package_config("tank_bringup_scripts", "scenario.yaml")), *extra],
+        "scenario": [*scenario_files(scenario), *extra],
     }
+
+
+def check_plant_parameter_file(path: str) -> None:
+    """A plant parameter file sets tank.* parameters (of every node or of ``plant``) and nothing else."""
+    others = sorted(k for k in read_parameter_file(path, "plant") if not k.startswith(PLANT_PARAMETER_PREFIX))
+    if others:
+        raise ParameterFileError(f"{path}: a plant parameter file may set only {PLANT_PARAMETER_PREFIX}* parameters, "
+                                 f"got {', '.join(others)}")
 
 
 def load_configuration(args: argparse.Namespace) -> Configuration:
     """Package defaults, then ``--params-file`` files, then the command-line overrides.
     Bad values raise ValueError naming the parameter."""
-    files = configuration_files(args.params_file)
+    files = configuration_files(args.params_file, args.scenario)
     params = load_tank_parameters(*files["tank"])
     settings = load_mpc_settings(*files["controller"]).replace(
         **{k: v for k, v in (("N", args.horizon), ("Q_x", args.q_x), ("Q_u", args.q_u)) if v is not None})
     settings.check_against(params)
     tuning = load_estimator_tuning(*files["estimator"])
+    estimator_values, source = read_parameter_files(files["estimator"]), ", ".join(files["estimator"])
+    estimator = args.estimator or require(estimator_values, "estimator.method", str, source)
+    if estimator not in ESTIMATOR_METHODS:
+        raise ValueError(f"{source}: estimator.method must be one of {', '.join(ESTIMATOR_METHODS)}, got {estimator!r}")
+    mhe = MHESettings.from_mapping(estimator_values, source)
     scenario = load_scenario(*files["scenario"])
     reference = scenario.reference
     if args.step_times is not None or args.levels is not None:
@@ -85,4 +118,12 @@ def load_configuration(args: argparse.Namespace) -> Configuration:
     )
     if not 0.0 <= scenario.initial_level <= params.h_max:
         raise ValueError(f"initial level must lie in [0, {params.h_max}] m, got {scenario.initial_level}")
-    return Configuration(params, settings, tuning, scenario)
+    plant_file = args.plant_params_file or scenario.plant_parameters_file()
+    plant_files = [] if plant_file is None else [str(plant_file)]
+    for path in plant_files:
+        check_plant_parameter_file(path)
+    plant_params = load_tank_parameters(*files["tank"], *plant_files) if plant_files else params
+    if not 0.0 <= scenario.initial_level <= plant_params.h_max:
+        raise ValueError(f"initial level must lie in [0, {plant_params.h_max}] m (the plant's tank.height), "
+                         f"got {scenario.initial_level}")
+    return Configuration(params, settings, tuning, scenario, plant_params, plant_files, estimator, mhe)

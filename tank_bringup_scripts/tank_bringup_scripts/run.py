@@ -28,6 +28,7 @@ import yaml
 
 from tank_bringup_scripts.cli import add_configuration_arguments, configuration_files, parse_configuration
 from tank_plant.modes import MODES
+from tank_plant.simulator import DisturbanceProfile
 
 CLOCK_MODES = ("lockstep", "realtime", "accelerated")
 #: Wall seconds from the stop request until every child is gone (SIGKILL for the rest); the last
@@ -140,10 +141,12 @@ def run_parameters(args: argparse.Namespace, config, bag: Path | None) -> dict:
             "use_sim_time": False, "clock_mode": args.clock, "real_time_factor": float(args.rate),
             "initial_level": sc.initial_level, "disturbance": sc.disturbance,
             "disturbance_start": sc.disturbance_start, "noise_std": sc.noise_std, "seed": sc.seed,
+            **disturbance_profile_parameters(sc.disturbance_profile),
             "stop_time": float(sc.duration), "lockstep.autostart": False,
             "lockstep.wait_for_subscribers": (["recorder"] if bag is not None else []) + args.wait_for_subscriber
             or [""],
         },
+        "/**/estimator": {"estimator.method": config.estimator},
         "/**/controller": {"mode": args.mode, "mpc.horizon": s.N, "mpc.weight_tracking": s.Q_x,
                            "mpc.weight_input_rate": s.Q_u},
         "/**/reference_publisher": {"scenario.reference_times": [float(t) for t in sc.reference.times],
@@ -155,6 +158,24 @@ def run_parameters(args: argparse.Namespace, config, bag: Path | None) -> dict:
             waits.append("/clock")
         nodes["/**/recorder"] = {"bag": str(bag), "wait_for": waits, "use_sim_time": sim_time}
     return {name: {"ros__parameters": values} for name, values in nodes.items()}
+
+
+def node_parameter_files(args: argparse.Namespace, config, run_file: Path) -> dict[str, list[str]]:
+    """The parameter files of each node, in the order they apply: tank.yaml, the node's
+    package file, the ``--params-file`` files, the plant's own tank parameters (plant-model
+    mismatch: the plant's only), the run's file."""
+    files = configuration_files(args.params_file, args.scenario)
+    package = {"recorder": [], "reference_publisher": [files["scenario"][0]], "estimator": [files["estimator"][0]],
+               "controller": [files["controller"][0]], "plant": [str(Path(files["tank"][0]).with_name("plant.yaml"))]}
+    return {node: [files["tank"][0], *own, *args.params_file, *(config.plant_files if node == "plant" else []),
+                   str(run_file)] for node, own in package.items()}
+
+
+def disturbance_profile_parameters(profile: DisturbanceProfile) -> dict[str, list[float]]:
+    """The plant node's ``disturbance_profile.*`` parameters (ROS has no empty arrays: an
+    empty profile is the zero one at t = 0)."""
+    times, values = (list(profile.times), list(profile.values)) if profile.times else ([0.0], [0.0])
+    return {"disturbance_profile.times": times, "disturbance_profile.values": values}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -189,14 +210,11 @@ def main(argv: list[str] | None = None) -> int:
     workdir = Path(tempfile.mkdtemp(prefix="tank_run_"))
     run_file = workdir / "run.yaml"
     run_file.write_text(yaml.safe_dump(run_parameters(args, config, args.bag)))
-    files = configuration_files(args.params_file)
+    node_files = node_parameter_files(args, config, run_file)
     common = ["-r", f"__ns:={args.namespace}"]
 
-    def params(*package_files: str) -> list[str]:
-        out = []
-        for f in [files["tank"][0], *package_files, *args.params_file, str(run_file)]:
-            out += ["--params-file", f]
-        return out
+    def params(node: str) -> list[str]:
+        return [arg for f in node_files[node] for arg in ("--params-file", f)]
 
     from tank_bringup_scripts.monitor import Monitor, StopRequested  # rclpy only from here on
 
@@ -214,13 +232,13 @@ def main(argv: list[str] | None = None) -> int:
         recorder = None
         if args.bag:
             args.bag.parent.mkdir(parents=True, exist_ok=True)
-            recorder = stack.start("recorder", "tank_bringup_scripts.recorder", common + params(), watch_stdout=True)
+            recorder = stack.start("recorder", "tank_bringup_scripts.recorder", common + params("recorder"),
+                                   watch_stdout=True)
         stack.start("reference_publisher", "tank_bringup_scripts.reference_publisher",
-                    common + params(files["scenario"][0]))
-        stack.start("estimator", "tank_estimator.estimator_node", common + params(files["estimator"][0]))
-        stack.start("controller", "tank_mpc.controller_node", common + params(files["controller"][0]))
-        plant = stack.start("plant", "tank_plant.plant_node",
-                            common + params(str(Path(files["tank"][0]).with_name("plant.yaml"))))
+                    common + params("reference_publisher"))
+        stack.start("estimator", "tank_estimator.estimator_node", common + params("estimator"))
+        stack.start("controller", "tank_mpc.controller_node", common + params("controller"))
+        plant = stack.start("plant", "tank_plant.plant_node", common + params("plant"))
 
         def check() -> None:
             if stop["signal"] is not None:

@@ -32,7 +32,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args, config = parse_configuration(parser, argv)
     result = run_closed_loop(args.mode, config.scenario, config.params, config.settings, config.tuning,
-                             nmpc_solver=args.nmpc_solver)
+                             nmpc_solver=args.nmpc_solver, estimator=config.estimator, mhe=config.mhe,
+                             plant_params=config.plant_params)
     if args.csv:
         result.write_csv(args.csv)
     if args.png:
