@@ -25,6 +25,7 @@ setup(
             'simulate = tank_bringup_scripts.simulate:main',
             'run = tank_bringup_scripts.run:main',
             'report = tank_bringup_scripts.report:main',
+            'compare = tank_bringup_scripts.compare:main',
             'reference_publisher = tank_bringup_scripts.reference_publisher:main',
             'recorder = tank_bringup_scripts.recorder:main',
         ],
