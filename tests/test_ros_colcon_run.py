@@ -23,7 +23,7 @@ EXECUTABLES = {
     "tank_plant": {"plant"},
     "tank_estimator": {"estimator"},
     "tank_mpc": {"controller"},
-    "tank_bringup_scripts": {"simulate", "run", "report", "reference_publisher", "recorder"},
+    "tank_bringup_scripts": {"simulate", "run", "report", "compare", "reference_publisher", "recorder"},
 }
 
 #: ``ros2 pkg executables`` (ros2pkg.api.get_executable_paths), ``ros2 pkg prefix`` and the module
@@ -48,7 +48,8 @@ print(json.dumps({
     "AMENT_PREFIX_PATH": os.environ.get("AMENT_PREFIX_PATH", ""),
     "packages": packages,
     "executables": {name: get_executable_paths(name) for name in packages},
-    "config": {name: sorted(glob.glob(os.path.join(get_package_prefix(name), "share", name, "config", "*.yaml")))
+    "config": {name: sorted(glob.glob(os.path.join(get_package_prefix(name), "share", name, "config", "**", "*.yaml"),
+                                      recursive=True))
                for name in packages},
     "modules": {name: importlib.import_module(name).__file__ for name in packages},
 }))
@@ -98,10 +99,12 @@ def test_fresh_shell_finds_every_executable_as_ros2_pkg_executables_does(colcon_
 
 def test_fresh_shell_finds_the_config_files_under_ros2_pkg_prefix(ros2_pkg):
     for pkg in PACKAGES:
-        sources = sorted((REPO / pkg / "config").glob("*.yaml"))
-        installed = [Path(p) for p in ros2_pkg["config"][pkg]]
-        assert [p.name for p in installed] == [p.name for p in sources] != []
-        assert [p.read_bytes() for p in installed] == [p.read_bytes() for p in sources]
+        source_dir = REPO / pkg / "config"
+        installed_dir = Path(ros2_pkg["packages"][pkg]) / "share" / pkg / "config"
+        sources = sorted(p.relative_to(source_dir) for p in source_dir.rglob("*.yaml"))
+        installed = sorted(Path(p).relative_to(installed_dir) for p in ros2_pkg["config"][pkg])
+        assert installed == sources != []
+        assert [(installed_dir / p).read_bytes() for p in installed] == [(source_dir / p).read_bytes() for p in sources]
 
 
 def _executable(ros2_pkg: dict, pkg: str, name: str) -> Path:
@@ -171,3 +174,21 @@ def test_the_installed_nodes_close_the_loop(colcon_install, ros2_pkg, ros_env, t
     assert "stop_time reached at t = 20.0 s after 10 samples" in plant.output()
     flows = [r["data"]["data"] for r in echo.messages("/tank/inlet_flow")]
     assert len(flows) == 10 and all(0.0 <= u <= 0.1 for u in flows), flows
+
+
+def test_the_installed_compare_finds_the_scenario_library(colcon_install, ros2_pkg, ros_env, tmp_path):
+    """``compare --offline`` from a fresh shell: the library scenarios and the mismatch plant file
+    come from the install's share/ (the source tree is not on the path)."""
+    short = tmp_path / "short.yaml"
+    short.write_text("/**:\n  ros__parameters:\n    scenario:\n      duration: 20.0\n")
+    out = tmp_path / "out"
+    process = _run_in_fresh_shell(colcon_install, [_executable(ros2_pkg, "tank_bringup_scripts", "compare"),
+                                                   "--offline", "--scenarios", "bottom", "mismatch", "--modes", "lmpc",
+                                                   "--params-file", short, "--out", out], ros_env, tmp_path / "compare.log")
+    try:
+        assert process.wait(120) == 0, process.output()
+    finally:
+        process.stop()
+    assert set(json.loads((out / "compare.json").read_text())) == {"bottom", "mismatch"}
+    markdown = (out / "compare.md").read_text()
+    assert "## bottom: 1.6 -> 0.1 -> 0.05 m" in markdown and "## mismatch: paper reference" in markdown
