@@ -1,6 +1,7 @@
-"""Compare the controllers on the scenario library:
+"""Compare the controllers on every scenario of the library.
+
 ``python -m tank_bringup_scripts.compare [--modes nmpc lmpc] [--scenarios paper bottom ...]
-[--estimator ekf] [--offline] --out DIR``.
+[--estimator ekf] [--offline] --out DIR``
 
 Runs each scenario with each mode: by default through the ROS 2 graph in lockstep (``run``,
 each run in its own ROS domain, ``--domain-id`` + its index, one bag each under
