@@ -12,7 +12,8 @@ import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first
 from tank_bringup_scripts.closed_loop import ClosedLoopResult  # noqa: E402
 from tank_plant.model import TankParameters  # noqa: E402
 
-STYLE = {"nmpc": {"color": "tab:blue", "label": "NMPC"}, "lmpc": {"color": "tab:red", "label": "LMPC", "linestyle": "--"}}
+STYLE = {"nmpc": {"color": "tab:blue", "label": "NMPC"}, "lmpc": {"color": "tab:red", "label": "LMPC", "linestyle": "--"},
+         "ltv": {"color": "tab:green", "label": "LTV", "linestyle": "-."}}
 
 
 def plot_results(results: Sequence[ClosedLoopResult], params: TankParameters, path: str | os.PathLike[str], title: str = "") -> None:
