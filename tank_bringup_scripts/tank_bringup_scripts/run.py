@@ -75,11 +75,14 @@ class Stack:
         self.children: list[Child] = []
 
     def start(self, name: str, module: str, ros_args: list[str], watch_stdout: bool = False) -> Child:
+        return self.spawn(name, [sys.executable, "-m", module, "--ros-args", *ros_args], watch_stdout)
+
+    def spawn(self, name: str, argv: list[str], watch_stdout: bool = False) -> Child:
+        """``argv`` as child ``name``: output to logdir/<name>.log, stdout lines also kept with ``watch_stdout``."""
         log = self.logdir / f"{name}.log"
         handle = open(log, "w")
         process = subprocess.Popen(
-            [sys.executable, "-m", module, "--ros-args", *ros_args],
-            stdout=subprocess.PIPE if watch_stdout else handle, stderr=handle, env=self.env,
+            argv, stdout=subprocess.PIPE if watch_stdout else handle, stderr=handle, env=self.env,
             start_new_session=True, preexec_fn=_die_with_parent, text=True,
         )
         child = Child(name, process, log)
