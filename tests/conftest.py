@@ -1,4 +1,4 @@
-"""Shared pytest fixtures for the tank MPC stack."""
+"""Shared pytest fixtures for the tank MPC stack (the helpers they use: tests/support/)."""
 import os
 import shutil
 import subprocess
@@ -8,7 +8,7 @@ from typing import NamedTuple
 
 import pytest
 
-from ros_harness import PACKAGES, REPO
+from support.processes import PACKAGES, REPO
 
 
 class ColconInstall(NamedTuple):
@@ -37,28 +37,63 @@ def colcon_install(tmp_path_factory) -> ColconInstall:
 
 
 @pytest.fixture
-def ros_env(tmp_path):
+def ros_env():
     """A fresh ROS domain for the test: the environment for its child processes."""
-    from ros_harness import next_domain_id, ros_environment
+    from support.processes import ros_environment
 
-    return ros_environment(next_domain_id())
+    return ros_environment()
 
 
 @pytest.fixture
 def stop_at_teardown():
     """A list to append started NodeProcess objects to: each still running at the end of the
     test is stopped (SIGINT, then SIGKILL), even when the test failed half-way."""
-    from ros_harness import stop_all
+    from support.processes import stop_all
 
     processes = []
     yield processes
     stop_all(processes)
 
 
-def pytest_collection_modifyitems(config, items):
-    """Tests that start real node processes depend on DDS discovery and scheduling on a
-    shared 2-core machine: each gets one retry (reported as a rerun in the summary), so a
-    late-discovered endpoint does not fail CI, while a real defect still fails twice."""
-    for item in items:
-        if item.get_closest_marker("ros"):
-            item.add_marker(pytest.mark.flaky(reruns=1))
+@pytest.fixture(scope="session")
+def offline_paper():
+    """The paper's scenario in the offline closed loop, each mode once per session: shared by
+    the core tests and the ROS tests that compare with it."""
+    from tank_bringup_scripts.closed_loop import run_closed_loop
+    from tank_bringup_scripts.scenario import paper_scenario
+    from tank_estimator.filters import load_estimator_tuning
+    from tank_mpc.settings import load_mpc_settings
+    from tank_plant.model import load_tank_parameters
+    from tank_plant.modes import MODES
+
+    params, settings, tuning = load_tank_parameters(), load_mpc_settings(), load_estimator_tuning()
+    return {mode: run_closed_loop(mode, paper_scenario(), params, settings, tuning) for mode in MODES}
+
+
+@pytest.fixture(scope="session")
+def lockstep_runs(tmp_path_factory):
+    """The paper's scenario through the run script in lockstep, each mode twice, once per
+    session: {mode: [run, run]} (see support.runs.LockstepRun.finish), each run in its own ROS
+    domain, the first of each mode with an echo of every topic. The two modes run at the same
+    time (lockstep makes each run's numbers independent of timing)."""
+    from support.limits import T_S
+    from support.runs import LockstepRun
+    from tank_bringup_scripts.scenario import paper_scenario
+    from tank_plant.modes import MODES
+
+    base = tmp_path_factory.mktemp("lockstep")
+    duration = paper_scenario().duration
+    samples = round(duration / T_S)
+    out = {mode: [] for mode in MODES}
+    for i in range(2):
+        started = []
+        try:
+            for mode in MODES:
+                started.append(LockstepRun(mode, base / f"{mode}_{i}", duration, echo=(i == 0)))
+            for run in started:
+                out[run.mode].append(run.finish(samples))
+        finally:
+            for run in started:
+                run.abort()
+    print("lockstep wall times: " + ", ".join(f"{m} {r['wall']:.1f} s" for m, rs in out.items() for r in rs))
+    return out

@@ -5,9 +5,12 @@ import numpy as np
 import pytest
 
 from tank_bringup_scripts import simulate
+from tank_bringup_scripts.scenario import paper_scenario
+from tank_plant.model import load_tank_parameters
 
 HEADER = 't_s,reference_m,level_m,level_estimate_m,disturbance_estimate_m3s,inlet_flow_m3s,solve_time_s'
 PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
+PARAMS, SCENARIO = load_tank_parameters(), paper_scenario()
 
 
 def read_rows(path):
@@ -21,11 +24,12 @@ def test_csv(tmp_path, capsys):
     lines = path.read_text().splitlines()
     assert lines[0] == HEADER
     rows = np.array(read_rows(path))
-    assert rows.shape == (20, 7)
-    assert np.array_equal(rows[:, 0], np.arange(20) * 2.0)  # t = k*T_s
-    assert np.all(rows[:, 1] == 0.4)  # before the step at 50 s
-    assert rows[0, 2] == 0.4
-    assert np.all((rows[:, 5] >= 0.0) & (rows[:, 5] <= 0.1))
+    samples = round(40 / PARAMS.T_s)
+    assert rows.shape == (samples, 7)
+    assert np.array_equal(rows[:, 0], np.arange(samples) * PARAMS.T_s)  # t = k*T_s
+    assert np.array_equal(rows[:, 1], [SCENARIO.reference.value(t) for t in rows[:, 0]])  # the paper's reference
+    assert rows[0, 2] == SCENARIO.initial_level
+    assert np.all((rows[:, 5] >= PARAMS.q_min) & (rows[:, 5] <= PARAMS.q_max))
     assert np.all(rows[:, 6] >= 0.0)
     assert 'IAE' in capsys.readouterr().out  # the metrics table
 
@@ -44,7 +48,7 @@ def test_scenario_overrides(tmp_path):
             '--levels', '0.4', '0.6', '--disturbance', '0.002', '--horizon', '8', '--q-u', '50']
     assert simulate.main(argv) == 0
     rows = np.array(read_rows(path))
-    assert rows.shape == (30, 7)
+    assert rows.shape == (round(60 / PARAMS.T_s), 7)
     assert np.array_equal(rows[:, 1], np.where(rows[:, 0] >= 20.0, 0.6, 0.4))
 
 

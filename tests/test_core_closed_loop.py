@@ -12,24 +12,27 @@ from tank_estimator.filters import load_estimator_tuning
 from tank_mpc.reference import ReferenceProfile
 from tank_mpc.settings import load_mpc_settings
 from tank_plant.model import load_tank_parameters
+from tank_plant.modes import MODES
 
-MODES = ('nmpc', 'lmpc')
 RATE_TOL = 1e-9
-K_UP, K_DOWN = 25, 150  # reference steps at 50 s and 300 s
-K_FIRST_UP, K_FIRST_DOWN = K_UP - 9, K_DOWN - 9  # first samples whose preview sees a step
+PARAMS, SETTINGS, SCENARIO = load_tank_parameters(), load_mpc_settings(), paper_scenario()
+SAMPLES = SCENARIO.samples(PARAMS)
+#: The paper's reference: low, up at K_UP, down at K_DOWN (samples).
+(_, T_UP, T_DOWN), (LOW, HIGH, _) = SCENARIO.reference.times, SCENARIO.reference.levels
+K_UP, K_DOWN = round(T_UP / PARAMS.T_s), round(T_DOWN / PARAMS.T_s)
+#: The first samples whose preview r(t + j*T_s), j < N, sees a step.
+K_FIRST_UP, K_FIRST_DOWN = K_UP - (SETTINGS.N - 1), K_DOWN - (SETTINGS.N - 1)
 
 
 @pytest.fixture(scope='module')
 def config():
-    return load_tank_parameters(), load_mpc_settings(), load_estimator_tuning()
+    return PARAMS, SETTINGS, load_estimator_tuning()
 
 
 @pytest.fixture(scope='module')
-def paper(config):
-    """The paper's scenario, each controller run once for the module."""
-    params, settings, tuning = config
-    scenario = paper_scenario()
-    return {mode: run_closed_loop(mode, scenario, params, settings, tuning) for mode in MODES}
+def paper(offline_paper):
+    """The paper's scenario, each controller run once for the session (conftest.py)."""
+    return offline_paper
 
 
 @pytest.fixture(scope='module')
@@ -65,17 +68,18 @@ def test_paper_scenario_definition(config):
 def test_paper_samples(config, paper, mode):
     params, _, _ = config
     r = paper[mode]
-    assert len(r.t) == 200
-    assert np.array_equal(r.t, np.arange(200) * params.T_s)
-    assert r.level[0] == 0.4 and r.initial_flow == pytest.approx(params.q_L, rel=1e-15)
-    expected_reference = np.where((r.t >= 50.0) & (r.t < 300.0), 1.6, 0.4)
+    assert len(r.t) == SAMPLES
+    assert np.array_equal(r.t, np.arange(SAMPLES) * params.T_s)
+    assert r.level[0] == SCENARIO.initial_level
+    assert r.initial_flow == pytest.approx(params.k_v * math.sqrt(SCENARIO.initial_level), rel=1e-15)
+    expected_reference = np.where((r.t >= T_UP) & (r.t < T_DOWN), HIGH, LOW)
     assert np.array_equal(r.reference, expected_reference)
 
 
 @pytest.mark.parametrize('mode', MODES)
 def test_paper_all_samples_solved(paper, mode):
     r = paper[mode]
-    assert r.success.dtype == bool and r.success.shape == (200,)
+    assert r.success.dtype == bool and r.success.shape == (SAMPLES,)
     assert r.success.all(), [(k, s) for k, s in enumerate(r.status) if s != 'optimal']
     assert set(r.status) == {'optimal'}
 
@@ -86,9 +90,9 @@ def test_paper_constraints(config, paper, metrics, mode):
     r = paper[mode]
     u, h = r.inlet_flow, r.level
     assert np.all(np.isfinite(u)) and np.all(np.isfinite(h))
-    assert np.all(u >= 0.0) and np.all(u <= 0.1)
-    assert np.all(np.abs(rates(r)) <= 0.01 + RATE_TOL)
-    assert np.all(h >= 0.0) and np.all(h <= 2.0)
+    assert np.all(u >= params.q_min) and np.all(u <= params.q_max)
+    assert np.all(rates(r) >= settings.dq_min - RATE_TOL) and np.all(rates(r) <= settings.dq_max + RATE_TOL)
+    assert np.all(h >= settings.h_min) and np.all(h <= settings.h_max)
     assert metrics[mode].violations == 0
 
 
@@ -104,18 +108,18 @@ def test_paper_acts_nine_samples_ahead_of_the_step_up(paper, mode):
 def test_paper_acts_nine_samples_ahead_of_the_step_down(paper, mode):
     u = paper[mode].inlet_flow
     du = np.diff(u)  # du[k-1] = u[k] - u[k-1]
-    # On the 1.6 m plateau the flow has settled: the ten moves before k = 141 are tiny...
+    # On the upper plateau the flow has settled: the ten moves before K_FIRST_DOWN are tiny...
     assert np.all(np.abs(du[K_FIRST_DOWN - 11:K_FIRST_DOWN - 1]) < 1e-4)
-    # ...and at k = 141 (18 s before the step at 300 s) the flow clearly moves.
+    # ...and at K_FIRST_DOWN (N - 1 samples before the step down) the flow clearly moves.
     assert abs(u[K_FIRST_DOWN] - u[K_FIRST_DOWN - 1]) > 1e-3
 
 
 @pytest.mark.parametrize('mode', MODES)
 def test_paper_step_down_is_the_cause_of_the_move_at_141(config, paper, mode):
-    """Counterfactual: without the step down the inputs are identical up to k = 140
-    and differ from k = 141 on, so the move at 141 comes from the preview of the step."""
+    """Counterfactual: without the step down the inputs are identical up to K_FIRST_DOWN - 1
+    and differ from K_FIRST_DOWN on, so the move there comes from the preview of the step."""
     params, settings, tuning = config
-    no_down = paper_scenario().with_overrides(reference=ReferenceProfile([0.0, 50.0], [0.4, 1.6]))
+    no_down = SCENARIO.with_overrides(reference=ReferenceProfile([0.0, T_UP], [LOW, HIGH]))
     r = run_closed_loop(mode, no_down, params, settings, tuning)
     u = paper[mode].inlet_flow
     np.testing.assert_allclose(r.inlet_flow[:K_FIRST_DOWN], u[:K_FIRST_DOWN], rtol=0.0, atol=1e-12)
@@ -125,8 +129,8 @@ def test_paper_step_down_is_the_cause_of_the_move_at_141(config, paper, mode):
 @pytest.mark.parametrize('mode', MODES)
 def test_paper_moves_at_the_rate_limit(paper, mode):
     d = rates(paper[mode])
-    up = np.abs(d[K_FIRST_UP:K_UP + 10] - 0.01) <= 1e-12
-    down = np.abs(d[K_FIRST_DOWN:K_DOWN + 10] + 0.01) <= 1e-12
+    up = np.abs(d[K_FIRST_UP:K_UP + 10] - SETTINGS.dq_max) <= 1e-12
+    down = np.abs(d[K_FIRST_DOWN:K_DOWN + 10] - SETTINGS.dq_min) <= 1e-12
     assert longest_run(up) >= 4, d[K_FIRST_UP:K_UP + 10]
     assert longest_run(down) >= 8, d[K_FIRST_DOWN:K_DOWN + 10]
 
@@ -134,23 +138,23 @@ def test_paper_moves_at_the_rate_limit(paper, mode):
 @pytest.mark.parametrize('mode', MODES)
 def test_paper_saturates_at_q_max_while_filling(paper, mode):
     r = paper[mode]
-    at_max = np.abs(r.inlet_flow - 0.1) <= 1e-12
+    at_max = np.abs(r.inlet_flow - PARAMS.q_max) <= 1e-12
     assert not at_max[:K_FIRST_UP].any() and not at_max[K_DOWN:].any()
     assert longest_run(at_max[K_FIRST_UP:K_DOWN]) >= 40  # NMPC 55 samples, LMPC 57 (from k = 22)
     k = np.flatnonzero(at_max)
     assert np.all(np.diff(r.level[k[0]:k[-1] + 2]) > 0.0)  # filling throughout
     # The lower bound is reached (q_min = 0) while draining after the step down.
-    assert np.any(r.inlet_flow[K_DOWN:] == 0.0)
+    assert np.any(r.inlet_flow[K_DOWN:] == PARAMS.q_min)
 
 
 def test_nmpc_settles_at_exact_steady_state_flows(config, paper):
     params, _, _ = config
     u = paper['nmpc'].inlet_flow
-    assert abs(u[K_FIRST_DOWN - 1] - params.k_v * math.sqrt(1.6)) < 1e-4  # k = 140
-    assert abs(u[-1] - params.k_v * math.sqrt(0.4)) < 1e-4  # k = 199
-    assert abs(u[K_FIRST_DOWN - 1] - 0.094868) < 1e-4 and abs(u[-1] - 0.047434) < 1e-4
+    assert abs(u[K_FIRST_DOWN - 1] - params.k_v * math.sqrt(HIGH)) < 1e-4  # the last sample on the plateau
+    assert abs(u[-1] - params.k_v * math.sqrt(LOW)) < 1e-4  # the last sample
+    assert abs(u[K_FIRST_DOWN - 1] - 0.094868) < 1e-4 and abs(u[-1] - 0.047434) < 1e-4  # SPEC section 5's numbers
     level = paper['nmpc'].level
-    assert abs(level[K_FIRST_DOWN - 1] - 1.6) < 1e-4 and abs(level[-1] - 0.4) < 1e-4
+    assert abs(level[K_FIRST_DOWN - 1] - HIGH) < 1e-4 and abs(level[-1] - LOW) < 1e-4
 
 
 def test_lmpc_undershoots_more_than_nmpc_on_the_step_down(paper, metrics):
@@ -187,7 +191,7 @@ D_TRUE = -0.005
 @pytest.fixture(scope='module')
 def offset_free(config):
     params, settings, tuning = config
-    scenario = paper_scenario().with_overrides(
+    scenario = SCENARIO.with_overrides(
         reference=ReferenceProfile.constant(0.8), duration=600.0, disturbance=D_TRUE, disturbance_start=0.0)
     return {mode: run_closed_loop(mode, scenario, params, settings, tuning) for mode in MODES}
 
@@ -195,13 +199,13 @@ def offset_free(config):
 @pytest.mark.parametrize('mode', MODES)
 def test_offset_free_with_constant_inflow_disturbance(offset_free, mode):
     r = offset_free[mode]
-    assert r.level[0] == 0.4 and np.all(r.reference == 0.8)
+    assert r.level[0] == SCENARIO.initial_level and np.all(r.reference == 0.8)
     assert r.success.all()
     last = r.t >= 400.0  # the last 200 s
     assert np.all(np.abs(r.level[last] - 0.8) < 1e-3), np.max(np.abs(r.level[last] - 0.8))
     assert abs(r.level[-1] - 0.8) < 1e-4
     # At rest, the applied flow balances the valve and the disturbance.
-    assert r.inlet_flow[-1] + D_TRUE == pytest.approx(0.075 * math.sqrt(r.level[-1]), abs=1e-5)
+    assert r.inlet_flow[-1] + D_TRUE == pytest.approx(PARAMS.k_v * math.sqrt(r.level[-1]), abs=1e-5)
 
 
 def test_ekf_disturbance_estimate_converges(offset_free):
@@ -214,8 +218,9 @@ def test_ekf_disturbance_estimate_converges(offset_free):
 
 def test_nmpc_and_lmpc_agree_near_linearisation_point(config):
     params, settings, tuning = config
-    scenario = paper_scenario().with_overrides(reference=ReferenceProfile([0.0, 50.0], [0.40, 0.42]),
-                                               duration=200.0)
+    h_L = params.h_L
+    scenario = SCENARIO.with_overrides(initial_level=h_L, reference=ReferenceProfile([0.0, 50.0], [h_L, h_L + 0.02]),
+                                       duration=200.0)
     un, ul = (run_closed_loop(mode, scenario, params, settings, tuning).inlet_flow for mode in MODES)
     move = float(np.max(np.abs(un - params.q_L)))
     assert move > 1e-3  # the flow did move (about 2.2e-3 m^3/s)

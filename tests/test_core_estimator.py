@@ -15,9 +15,12 @@ from tank_plant.model import linearise, load_tank_parameters
 from tank_plant.simulator import TankSimulator
 
 
+PARAMS = load_tank_parameters()
+
+
 @pytest.fixture(scope='module')
 def params():
-    return load_tank_parameters()
+    return PARAMS
 
 
 @pytest.fixture(scope='module')
@@ -41,7 +44,7 @@ def test_initial_state_is_spec(params, tuning, design):
     assert tuning.R == 1e-4
 
 
-@pytest.mark.parametrize('h', [0.05, 0.4, 1.0, 1.6, 2.0])
+@pytest.mark.parametrize('h', [0.05, 0.4, 1.0, 1.6, PARAMS.h_max])
 def test_ekf_stays_put_at_a_steady_state(params, tuning, h):
     f = make_filter('nonlinear', params, tuning)
     f.reset(level=h)
@@ -141,8 +144,8 @@ def test_level_estimate_stays_in_tank(params, tuning, design):
         f.propagate(0.0)
         assert 0.0 <= f.level <= params.h_max
     for _ in range(50):
-        f.correct(2.5)
-        f.propagate(0.1)
+        f.correct(params.h_max + 0.5)
+        f.propagate(params.q_max)
         assert 0.0 <= f.level <= params.h_max
     assert np.all(np.isfinite(f.z)) and np.all(np.isfinite(f.P))
     assert np.allclose(f.P, f.P.T) and np.all(np.linalg.eigvalsh(f.P) > 0.0)

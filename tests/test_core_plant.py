@@ -19,14 +19,22 @@ from tank_plant.model import (
 from tank_plant.simulator import IntegratorSettings, TankSimulator
 
 
+PARAMS = load_tank_parameters()
+
+
 @pytest.fixture(scope='module')
 def params():
-    return load_tank_parameters()
+    return PARAMS
 
 
-def spec_level_rate(h, q, k_v=0.075, h_max=2.0, R1=1.0, R2=0.4):
-    """SPEC section 1, written out independently of tank_plant.model."""
-    return (q - k_v * math.sqrt(max(h, 0.0))) / (math.pi * (R2 + (R1 - R2) * h / h_max) ** 2)
+def spec_area(h, p=PARAMS):
+    """A(h) = pi*(R2 + (R1 - R2)*h/h_max)^2 [m^2] (SPEC section 1), written out independently of tank_plant.model."""
+    return math.pi * (p.R2 + (p.R1 - p.R2) * h / p.h_max) ** 2
+
+
+def spec_level_rate(h, q, p=PARAMS):
+    """dh/dt = (q - k_v*sqrt(h))/A(h) [m/s] (SPEC section 1), written out independently of tank_plant.model."""
+    return (q - p.k_v * math.sqrt(max(h, 0.0))) / spec_area(h, p)
 
 
 # -- parameters -------------------------------------------------------------------------
@@ -45,38 +53,38 @@ def test_q_L_is_computed_from_h_L(params):
     assert params.q_L == pytest.approx(0.0474342, abs=1e-7)
     assert params.q_L == pytest.approx(params.k_v * math.sqrt(params.h_L), rel=1e-15)
     # It follows the linearisation level; it is never a parameter of its own.
-    assert params.replace(h_L=1.0).q_L == pytest.approx(0.075, rel=1e-15)
+    assert params.replace(h_L=1.0).q_L == pytest.approx(params.k_v, rel=1e-15)
     assert params.replace(h_L=1.6).q_L == pytest.approx(0.0948683, abs=1e-7)
     assert not any('q_L' in name or 'flow_l' in name.lower() for name in params.to_mapping())
 
 
 def test_area_and_outflow(params):
-    assert area(0.0, params) == pytest.approx(math.pi * 0.4 ** 2, rel=1e-15)
-    assert area(2.0, params) == pytest.approx(math.pi * 1.0 ** 2, rel=1e-15)
-    assert area(1.0, params) == pytest.approx(math.pi * 0.7 ** 2, rel=1e-15)
-    assert outflow(1.6, params) == pytest.approx(0.075 * math.sqrt(1.6), rel=1e-15)
+    assert area(0.0, params) == pytest.approx(math.pi * params.R2 ** 2, rel=1e-15)  # bottom
+    assert area(params.h_max, params) == pytest.approx(math.pi * params.R1 ** 2, rel=1e-15)  # top
+    assert area(1.0, params) == pytest.approx(spec_area(1.0), rel=1e-15)
+    assert outflow(1.6, params) == pytest.approx(params.k_v * math.sqrt(1.6), rel=1e-15)
     assert outflow(0.0, params) == 0.0
     assert outflow(-0.5, params) == 0.0  # an empty tank has no outflow, never sqrt(<0)
 
 
-@pytest.mark.parametrize('h', [0.0, 0.05, 0.4, 1.0, 1.6, 2.0])
-@pytest.mark.parametrize('q', [0.0, 0.03, 0.1])
+@pytest.mark.parametrize('h', [0.0, 0.05, 0.4, 1.0, 1.6, PARAMS.h_max])
+@pytest.mark.parametrize('q', [PARAMS.q_min, 0.03, PARAMS.q_max])
 def test_level_rate_is_the_spec_ode(params, h, q):
     assert level_rate(h, q, params) == pytest.approx(spec_level_rate(h, q), rel=1e-13, abs=1e-16)
 
 
 def test_euler_design_model(params):
     x, u, d = 0.7, 0.08, -0.004
-    expected = x + 2.0 * spec_level_rate(x, u + d)
+    expected = x + params.T_s * spec_level_rate(x, u + d)
     assert euler_step(x, u, d, params) == pytest.approx(expected, rel=1e-14)
     # Defined for every real level (no sqrt of a negative number, no NaN).
     assert math.isfinite(euler_step(-0.3, 0.05, 0.0, params))
 
 
-@pytest.mark.parametrize('h', [0.0, 0.4, 1.6, 2.0])
+@pytest.mark.parametrize('h', [0.0, 0.4, 1.6, PARAMS.h_max])
 def test_steady_state_flow_and_level_are_inverse(params, h):
     q = steady_state_flow(h, params)
-    assert q == pytest.approx(0.075 * math.sqrt(h), rel=1e-15, abs=1e-18)
+    assert q == pytest.approx(params.k_v * math.sqrt(h), rel=1e-15, abs=1e-18)
     assert steady_state_level(q, params) == pytest.approx(h, rel=1e-14, abs=1e-15)
     assert level_rate(h, q, params) == pytest.approx(0.0, abs=1e-16)
 
@@ -85,26 +93,27 @@ def test_steady_state_flow_and_level_are_inverse(params, h):
 
 def test_linear_model_reference_numbers(params):
     m = linearise(params)
-    assert m.h_L == 0.4
+    assert m.h_L == params.h_L
     assert m.q_L == pytest.approx(0.0474342, abs=1e-7)
     assert m.a == pytest.approx(-0.0697983, abs=1e-6)
     assert m.b == pytest.approx(1.177182, abs=1e-6)
     assert m.a_d == pytest.approx(0.869709, abs=1e-6)
     assert m.b_d == pytest.approx(2.197420, abs=1e-6)
-    assert m.T_s == 2.0
+    assert m.T_s == params.T_s
 
 
 @pytest.mark.parametrize('h_L', [0.2, 0.4, 1.0, 1.6])
 def test_linear_model_formulas(params, h_L):
     m = linearise(params.replace(h_L=h_L))
-    A = math.pi * (0.4 + 0.6 * h_L / 2.0) ** 2
-    a = -0.075 / (2.0 * math.sqrt(h_L) * A)
+    A = spec_area(h_L)
+    a = -params.k_v / (2.0 * math.sqrt(h_L) * A)
     b = 1.0 / A
-    assert m.q_L == pytest.approx(0.075 * math.sqrt(h_L), rel=1e-14)
+    T_s = params.T_s
+    assert m.q_L == pytest.approx(params.k_v * math.sqrt(h_L), rel=1e-14)
     assert m.a == pytest.approx(a, rel=1e-12)
     assert m.b == pytest.approx(b, rel=1e-12)
-    assert m.a_d == pytest.approx(math.exp(a * 2.0), rel=1e-12)
-    assert m.b_d == pytest.approx((math.exp(a * 2.0) - 1.0) * b / a, rel=1e-12)
+    assert m.a_d == pytest.approx(math.exp(a * T_s), rel=1e-12)
+    assert m.b_d == pytest.approx((math.exp(a * T_s) - 1.0) * b / a, rel=1e-12)
     # Same as linearise(p, h_L) with an explicit point.
     assert linearise(params, h_L).a == pytest.approx(m.a, rel=1e-15)
 
@@ -118,7 +127,7 @@ def test_linear_model_step_is_exact_zoh(params):
     assert m.step(dx0, du, d) == pytest.approx(sol.y[0, -1], abs=1e-12)
 
 
-@pytest.mark.parametrize('h_L', [0.0, 2.0, -0.1, 2.5])
+@pytest.mark.parametrize('h_L', [0.0, PARAMS.h_max, -0.1, PARAMS.h_max + 0.5])
 def test_linearisation_point_outside_tank_rejected(params, h_L):
     with pytest.raises(ValueError, match='linearisation level'):
         linearise(params, h_L)
@@ -140,12 +149,14 @@ def test_steady_state_holds_level(params, h0):
 def _input_sequence():
     # Fill, hold, drain, random: covers rising and falling levels over most of the tank.
     rng = np.random.default_rng(20240611)
-    return np.concatenate([np.full(40, 0.1), np.full(10, 0.06), np.full(40, 0.01),
-                           rng.uniform(0.0, 0.1, 40)])
+    q_max = PARAMS.q_max
+    return np.concatenate([np.full(40, q_max), np.full(10, 0.6 * q_max), np.full(40, 0.1 * q_max),
+                           rng.uniform(PARAMS.q_min, q_max, 40)])
 
 
 def _run(params, inputs, integrator=None):
-    sim = TankSimulator(params, 0.4) if integrator is None else TankSimulator(params, 0.4, integrator=integrator)
+    h0 = params.h_L
+    sim = TankSimulator(params, h0) if integrator is None else TankSimulator(params, h0, integrator=integrator)
     levels = []
     for q in inputs:
         levels.append(sim.step(float(q), params.T_s))
@@ -164,13 +175,14 @@ def test_default_integrator_matches_tight_reference(params):
 
 def test_simulator_integrates_the_spec_ode_not_euler(params):
     """One sample of a large transient against an independent integration of SPEC's ODE."""
-    sim = TankSimulator(params, 0.4)
-    h = sim.step(0.1, params.T_s)
-    exact = solve_ivp(lambda t, y: [spec_level_rate(y[0], 0.1)], (0.0, 2.0), [0.4],
+    h0, q = params.h_L, params.q_max
+    sim = TankSimulator(params, h0)
+    h = sim.step(q, params.T_s)
+    exact = solve_ivp(lambda t, y: [spec_level_rate(y[0], q)], (0.0, params.T_s), [h0],
                       method='Radau', rtol=1e-13, atol=1e-15).y[0, -1]
     assert h == pytest.approx(exact, abs=1e-9)
     # The Euler design model is visibly different over one sample.
-    assert abs(euler_step(0.4, 0.1, 0.0, params) - h) > 1e-3
+    assert abs(euler_step(h0, q, 0.0, params) - h) > 1e-3
 
 
 def test_integrator_settings_are_validated():
@@ -223,21 +235,22 @@ def test_overflow_stays_full_and_spills(params):
 
 
 def test_no_overflow_without_excess_inflow(params):
-    """q_max alone holds the level below h_max: steady state (0.1/0.075)^2 = 1.78 m
+    """q_max alone holds the level below h_max: steady state (q_max/k_v)^2 = 1.78 m
     (time constant about 100 s there, so 1200 s to settle to 1e-6 m)."""
     sim = TankSimulator(params, 1.9)
     levels = [sim.step(params.q_max, params.T_s) for _ in range(600)]
     assert np.all(np.diff(levels) < 0.0)
-    assert levels[-1] == pytest.approx((0.1 / 0.075) ** 2, abs=1e-6)
+    assert levels[-1] == pytest.approx((params.q_max / params.k_v) ** 2, abs=1e-6)
     assert sim.spilled_volume == 0.0
 
 
 def test_time_varying_disturbance(params):
-    sim = TankSimulator(params, 0.4, disturbance=lambda t: 0.01 if t >= 4.0 else 0.0)
+    h0, T_s = params.h_L, params.T_s
+    sim = TankSimulator(params, h0, disturbance=lambda t: 0.01 if t >= 2 * T_s else 0.0)
     q = params.q_L
-    assert sim.step(q, 2.0) == pytest.approx(0.4, abs=1e-9)
-    assert sim.step(q, 2.0) == pytest.approx(0.4, abs=1e-9)
-    assert sim.step(q, 2.0) > 0.4 + 1e-3
+    assert sim.step(q, T_s) == pytest.approx(h0, abs=1e-9)
+    assert sim.step(q, T_s) == pytest.approx(h0, abs=1e-9)
+    assert sim.step(q, T_s) > h0 + 1e-3
 
 
 def test_measurement_noise_is_seeded(params):
@@ -259,13 +272,13 @@ def test_non_finite_flow_rejected(params, q):
     assert sim.h == 0.4 and sim.t == 0.0  # nothing happened
 
 
-@pytest.mark.parametrize('h0', [-1e-6, -0.1, 2.0 + 1e-6, 3.0, math.nan, math.inf])
+@pytest.mark.parametrize('h0', [-1e-6, -0.1, PARAMS.h_max + 1e-6, PARAMS.h_max + 1.0, math.nan, math.inf])
 def test_initial_level_outside_tank_rejected(params, h0):
     with pytest.raises(ValueError, match=r'initial level must lie in \[0, h_max\]'):
         TankSimulator(params, h0)
 
 
-@pytest.mark.parametrize('h0', [0.0, 2.0])
+@pytest.mark.parametrize('h0', [0.0, PARAMS.h_max])
 def test_initial_level_at_limits_accepted(params, h0):
     assert TankSimulator(params, h0).h == h0
 

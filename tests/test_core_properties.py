@@ -24,8 +24,8 @@ RATE_TOL = 1e-9
 PROPERTY = settings(max_examples=500, deadline=None, derandomize=True, database=None,
                     suppress_health_check=[HealthCheck.too_slow])
 
-levels = st.floats(0.0, 2.0, allow_nan=False, allow_infinity=False)
-flows = st.floats(0.0, 0.1, allow_nan=False, allow_infinity=False)
+levels = st.floats(0.0, PARAMS.h_max, allow_nan=False, allow_infinity=False)
+flows = st.floats(PARAMS.q_min, PARAMS.q_max, allow_nan=False, allow_infinity=False)
 disturbances = st.floats(-0.05, 0.05, allow_nan=False, allow_infinity=False)
 references = st.one_of(levels, st.lists(levels, min_size=N, max_size=N).map(np.array))
 
@@ -49,8 +49,7 @@ def check_admissible(sol: MPCSolution, u_prev: float) -> None:
     assert isinstance(sol, MPCSolution)
     assert math.isfinite(sol.u), sol
     assert PARAMS.q_min <= sol.u <= PARAMS.q_max, sol
-    assert abs(sol.u - u_prev) <= 0.01 + RATE_TOL, (sol.u, u_prev)
-    assert SETTINGS.dq_min - RATE_TOL <= sol.u - u_prev <= SETTINGS.dq_max + RATE_TOL
+    assert SETTINGS.dq_min - RATE_TOL <= sol.u - u_prev <= SETTINGS.dq_max + RATE_TOL, (sol.u, u_prev)
     # The predicted trajectories are finite too (no NaN from sqrt of a negative level).
     assert sol.inputs.shape == (N,) and np.all(np.isfinite(sol.inputs))
     assert sol.levels.shape == (N + 1,) and np.all(np.isfinite(sol.levels))
@@ -108,7 +107,7 @@ def compare_with_ipopt(nmpc, ipopt, level_strategy, reference_strategy, max_exam
 
 
 def test_nmpc_first_move_equals_ipopt(nmpc, ipopt):
-    """Whole domain of the other property tests: x0, r in [0, 2], u_prev in [0, 0.1], d in [-0.05, 0.05]."""
+    """Whole domain of the other property tests: x0, r in [0, h_max], u_prev in [q_min, q_max], d in [-0.05, 0.05]."""
     outcomes, both, mismatches, sqp_ok = compare_with_ipopt(nmpc, ipopt, levels, references, 250)
     assert len(both) >= 100, (len(both), len(outcomes))
     # The SQP solves nearly every problem from a cold start. (It used to fail on every later
@@ -129,7 +128,7 @@ def test_nmpc_first_move_equals_ipopt_away_from_empty(nmpc, ipopt):
     """Levels and references of at least 10 cm: the predictions stay clear of the nearly
     empty tank, where the Euler model with T_s = 2 s is unstable (|1 + a(h)*T_s| > 1 for
     h < 5.6 mm) and the NLP has several local minima."""
-    high = st.floats(0.1, 2.0, allow_nan=False)
+    high = st.floats(0.1, PARAMS.h_max, allow_nan=False)
     high_references = st.one_of(high, st.lists(high, min_size=N, max_size=N).map(np.array))
     outcomes, both, mismatches, sqp_ok = compare_with_ipopt(nmpc, ipopt, high, high_references, 250)
     assert len(both) >= 0.98 * len(outcomes), (len(both), len(outcomes))
@@ -140,12 +139,12 @@ def test_reset_forgets_everything(nmpc):
     """After reset() the controller answers like a freshly built one, whatever came before."""
     rng = np.random.default_rng(5)
     for _ in range(30):
-        x0, u_prev, d = rng.uniform(0, 2), rng.uniform(0, 0.1), rng.uniform(-0.05, 0.05)
-        r = rng.uniform(0, 2, N)
+        x0, u_prev, d = rng.uniform(0, PARAMS.h_max), rng.uniform(PARAMS.q_min, PARAMS.q_max), rng.uniform(-0.05, 0.05)
+        r = rng.uniform(0, PARAMS.h_max, N)
         nmpc.solve(x0, u_prev, d, r)  # leave some state behind
         nmpc.reset()
-        x0, u_prev, d = rng.uniform(0, 2), rng.uniform(0, 0.1), rng.uniform(-0.05, 0.05)
-        r = rng.uniform(0, 2, N)
+        x0, u_prev, d = rng.uniform(0, PARAMS.h_max), rng.uniform(PARAMS.q_min, PARAMS.q_max), rng.uniform(-0.05, 0.05)
+        r = rng.uniform(0, PARAMS.h_max, N)
         a = nmpc.solve(x0, u_prev, d, r)
         b = NMPC(PARAMS, SETTINGS).solve(x0, u_prev, d, r)
         assert (a.success, a.status) == (b.success, b.status)

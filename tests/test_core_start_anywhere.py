@@ -11,9 +11,9 @@ from tank_estimator.filters import load_estimator_tuning, make_filter
 from tank_mpc.reference import ReferenceProfile
 from tank_mpc.settings import load_mpc_settings
 from tank_plant.model import load_tank_parameters, steady_state_flow
+from tank_plant.modes import MODES
 from tank_plant.process import resting_flow
 
-MODES = ('nmpc', 'lmpc')
 #: Levels the stack is started at [m], across the whole tank.
 START_LEVELS = (0.05, 0.2, 1.0, 1.6, 1.9)
 #: A start at rest may move the level by at most this much [m].
@@ -80,14 +80,13 @@ def test_start_at_rest_anywhere_is_bumpless_offline(config, mode, h0):
 
 
 @pytest.mark.parametrize('mode', MODES)
-def test_filling_an_empty_tank_overshoots_no_more_than_the_paper(config, mode):
+def test_filling_an_empty_tank_overshoots_no_more_than_the_paper(config, offline_paper, mode):
     """From an empty tank with the inlet closed to the paper's upper level: the overshoot is
     the paper's step-up overshoot (both arrive saturated at q_max from below) within 0.01 mm."""
     params, settings, tuning = config
     paper = paper_scenario()
-    reference = paper_scenario().reference
-    top = max(reference.levels)
-    r = run_closed_loop(mode, paper, params, settings, tuning)
+    top = max(paper.reference.levels)
+    r = offline_paper[mode]
     paper_overshoot = compute_metrics(r.t, r.reference, r.level, r.inlet_flow, r.solve_time, params, settings,
                                       r.initial_flow).overshoot
     empty = paper.with_overrides(initial_level=0.0, initial_flow=params.q_min,

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 from catkin_pkg.package import parse_package
 
-from ros_harness import PACKAGES, REPO
+from support.processes import PACKAGES, REPO
 
 #: Third-party modules the packages import, and the package.xml dependency (rosdep key, or the PyPI
 #: name that rosdep must skip) that provides each. Any other non-stdlib import is a ROS package of

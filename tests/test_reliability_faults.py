@@ -9,6 +9,7 @@ in the test's domain, its children found with psutil before the fault.
 from __future__ import annotations
 
 import math
+import re
 import signal
 import subprocess
 import sys
@@ -19,14 +20,16 @@ import psutil
 import pytest
 from std_msgs.msg import Float64
 
-from ros_harness import NodeProcess, wait_for
-from test_reliability_support import H_MAX, LockstepStack, Probe, assert_flows_safe
+from support.limits import CONTROLLER_DEFAULTS, ERROR, H_MAX, OK, PLANT_DEFAULTS, T_S, VALVE, WARN, assert_flows_safe, steady_flow
+from support.probe import Probe
+from support.processes import NodeProcess, wait_for
+from support.stacks import LockstepStack
 
 pytestmark = pytest.mark.ros
 
-K_V = 0.075
-Q_0 = K_V * math.sqrt(0.4)  # the steady-state flow of h(0) = 0.4 m: the input before the first command
-WARN, ERROR, OK = 1, 2, 0
+#: The steady-state flow of the plant's h(0): the input before the first command [m^3/s].
+Q_0 = steady_flow(PLANT_DEFAULTS["initial_level"])
+T_S_NS = round(T_S * 1e9)
 
 
 @pytest.fixture
@@ -46,8 +49,8 @@ def stack_factory(ros_env, tmp_path):
 
 def test_estimator_killed_and_restarted(stack_factory):
     """SIGKILL of the estimator while the tank fills towards 1.2 m: the controller keeps
-    commanding every sample, goes ERROR 'estimate stale' (after estimate_timeout = 5 s of
-    plant time) and moves at the rate limit to the flow that holds the reference; a new
+    commanding every sample, goes ERROR 'estimate stale' (after estimate_timeout of plant
+    time, controller.yaml) and moves at the rate limit to the flow that holds the reference; a new
     estimator brings the level back to within 1 cm of the reference."""
     stack = stack_factory(levels=[1.2])
     wait_for(lambda: stack.levels()[-1] > 0.8, 120, "the level to pass 0.8 m")
@@ -76,9 +79,10 @@ def test_estimator_killed_and_restarted(stack_factory):
     stale = [s for s in dead if s["level"] == ERROR]
     assert len(stale) >= 6 and all(s["message"] == "safe input: estimate stale" for s in stale), \
         [(s["level"], s["message"]) for s in dead]
-    assert len(dead) - len(stale) <= 3, "stale later than estimate_timeout (5 s = 3 samples)"
+    late = math.ceil(CONTROLLER_DEFAULTS["estimate_timeout"] / T_S)
+    assert len(dead) - len(stale) <= late, f"stale later than estimate_timeout ({late} samples)"
     flows = [float(s["inlet_flow_m3s"]) for s in stale]
-    target = K_V * math.sqrt(1.2) - float(stale[-1]["disturbance_estimate_m3s"])
+    target = steady_flow(1.2) - float(stale[-1]["disturbance_estimate_m3s"])
     assert abs(flows[-1] - target) < 1e-9, (flows, target)
     after = [s for s in samples if s["wall"] > t_restart][-10:]
     assert all(s["level"] == OK and s["message"] == "optimal" for s in after)
@@ -89,23 +93,44 @@ def test_estimator_killed_and_restarted(stack_factory):
 def test_controller_killed_plant_goes_failsafe(stack_factory):
     """SIGKILL of the controller while the tank fills at q_max with an inflow disturbance of
     0.03 m^3/s (held, that flow would overflow the tank): the plant holds the last command
-    for command_timeout (6 s = 3 samples), then closes the inlet (failsafe_flow 0) and says
-    so on /diagnostics; the level never exceeds h_max."""
-    stack = stack_factory(levels=[1.9], plant={"disturbance": 0.03, "lockstep.step_timeout": 0.2})
+    for command_timeout (plant.yaml), then sets the valve to failsafe_flow and says so on
+    /diagnostics (failsafe_active); the level never exceeds h_max.
+
+    Everything is keyed to the plant's own account: its per-sample status (sample k,
+    failsafe_active, valve flow) and its applied_inlet_flow of each sample, all seen by
+    the probe from the plant's first sample on."""
+    stack = stack_factory(levels=[1.9], plant={"disturbance": 0.03})
     wait_for(lambda: stack.levels()[-1] > 1.3, 120, "the level to pass 1.3 m")
     stack.processes["controller"].kill9()
+    # without a controller each sample waits lockstep.step_timeout for its command: shorten the wait
+    assert stack.probe.set_parameters("/tank/plant", {"lockstep.step_timeout": 0.2})[0].successful
+    wait_for(lambda: any(s["failsafe_active"] == "True" for s in stack.plant_samples()), 60,
+             "the plant's failsafe_active on /diagnostics")
+    engaged = next(s for s in stack.plant_samples() if s["failsafe_active"] == "True")
+    first_failsafe = int(engaged["sample"])
+    stack.wait_samples(first_failsafe + 6)
+
+    # Every command the controller sent, one per sample from sample 0 on: the plant never went
+    # on without one before the kill (a timeout is logged with its sample time, at most 1/s).
     commands = stack.flows()
     last = len(commands) - 1  # the sample of the last command
-    stack.wait_samples(last + 15)
-    applied = [m.data for m in stack.probe.messages("/tank/applied_inlet_flow")]
-    first_failsafe = next(k for k in range(last + 1, len(applied)) if applied[k] == 0.0)
-    assert first_failsafe - last in (3, 4), (last, first_failsafe, applied[last:])
-    assert all(q == 0.0 for q in applied[first_failsafe:]), applied[first_failsafe:]
-    assert all(abs(q - commands[-1]) < 1e-12 for q in applied[last + 1:first_failsafe]), applied[last:]
+    timeouts = [float(t) for t in re.findall(r"no command within \S+ s at t = (\S+) s", stack.processes["plant"].output())]
+    assert all(t > last * T_S for t in timeouts), (last, timeouts)
+
+    plant = stack.plant_samples()
+    assert [int(s["sample"]) for s in plant] == list(range(len(plant)))
+    held = plant[last + 1:first_failsafe]
+    assert first_failsafe - last == round(VALVE.command_timeout / T_S), (last, first_failsafe)
+    assert all(s["failsafe_active"] == "False" and float(s["inlet_flow_m3s"]) == commands[-1] for s in held), held
+    assert all(s["failsafe_active"] == "True" and float(s["inlet_flow_m3s"]) == VALVE.failsafe_flow
+               for s in plant[first_failsafe:]), plant[first_failsafe:]
+    assert engaged["level"] == WARN and engaged["message"] == "fail-safe flow: no command", engaged
+    # applied_inlet_flow of sample k: the mean over [t_{k-1}, t_k]; the valve switched at t_{first_failsafe}
+    applied = stack.applied_flows()
+    assert applied[last + 1:first_failsafe + 1] == [commands[-1]] * (first_failsafe - last), applied[last:]
+    assert set(applied[first_failsafe + 1:]) == {VALVE.failsafe_flow}, applied[first_failsafe:]
     levels = stack.levels()
     assert max(levels) <= H_MAX and levels[-1] < max(levels[last:])
-    plant = [s for s in stack.probe.statuses("/tank/plant") if s["failsafe_active"] == "True"]
-    assert plant and plant[-1]["level"] == WARN and plant[-1]["message"] == "fail-safe flow: no command", plant[-1:]
     assert stack.processes["plant"].alive() and stack.processes["estimator"].alive()
     assert_flows_safe(commands, initial=applied[0])  # the valve's resting flow with the disturbance
 
@@ -347,7 +372,7 @@ def test_recorder_killed_bag_recovered(run_factory, tmp_path):
         true_level = [(m.log_time, ros.data) for _, c, m, ros in
                       make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(topics=["/tank/true_level"])]
     assert [data for _, data in true_level] == values
-    assert [log for log, _ in true_level] == [k * 2_000_000_000 for k in range(len(values))]
+    assert [log for log, _ in true_level] == [k * T_S_NS for k in range(len(values))]
     again = subprocess.run([sys.executable, "-m", "tank_bringup_scripts.report", str(run.bag)],
                            capture_output=True, text=True, timeout=120)
     assert again.returncode == 0 and f"using the copy recovered before: {bag}" in again.stdout, again.stdout

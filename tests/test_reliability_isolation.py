@@ -20,8 +20,10 @@ import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Float64
 
-from ros_harness import NodeProcess, wait_for
-from test_reliability_support import LockstepStack, Probe, start_node, stop_all
+from support.limits import T_S
+from support.probe import Probe
+from support.processes import NodeProcess, start_node, stop_all, wait_for
+from support.stacks import LockstepStack
 
 pytestmark = pytest.mark.ros
 
@@ -57,8 +59,8 @@ def _check_untouched(inside: Probe) -> None:
     nothing else (matched on the sample times of both nodes' /diagnostics)."""
     publishers = {i.node_name for i in inside.node.get_publishers_info_by_topic("/tank/inlet_flow")}
     assert publishers <= {"controller", "same_domain_control"}, publishers
-    plant = {round(float(s["sim_time_s"]) / 2.0): float(s["inlet_flow_m3s"]) for s in inside.statuses("/tank/plant")}
-    commands = {round(float(s["t_s"]) / 2.0): float(s["inlet_flow_m3s"])
+    plant = {round(float(s["sim_time_s"]) / T_S): float(s["inlet_flow_m3s"]) for s in inside.statuses("/tank/plant")}
+    commands = {round(float(s["t_s"]) / T_S): float(s["inlet_flow_m3s"])
                 for s in inside.statuses("/tank/controller") if "t_s" in s}
     samples = [k for k in commands if k + 1 in plant]
     assert len(samples) > 20, (len(plant), len(commands))

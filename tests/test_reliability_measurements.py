@@ -9,6 +9,7 @@ levels above h_max, a burst of 10 000 messages in 1 s, or nothing at all.
 from __future__ import annotations
 
 import math
+import sys
 import time
 
 import pytest
@@ -16,19 +17,18 @@ from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
-from ros_harness import wait_for
-from test_reliability_support import (
-    H_MAX, LATCHED, FakePlant, Probe, assert_flows_safe, start_burst, start_node, stop_all,
-)
+from support.fakes import FakePlant
+from support.limits import DQ_MAX, ERROR, H_MAX, OK, TOL, assert_flows_safe, steady_flow
+from support.probe import Probe
+from support.processes import SUPPORT, NodeProcess, start_node, stop_all, wait_for
+from tank_plant.ros.names import LATCHED_QOS
 
 pytestmark = pytest.mark.ros
 
-T_S = 0.2
+T_S = 0.2  # the sample time of this test's nodes and fake plant [s]
 STALE = 0.8  # = 4 samples
 WARMUP, WINDOW, AFTER = 8, 10, 12  # samples: before, during and after the bad data
-SETPOINT = 0.8  # from h(0) = 0.4: the tank is filling (a transient) while the bad data comes
-K_V = 0.075
-ERROR, OK = 2, 0
+SETPOINT = 0.8  # from h(0) = h_L: the tank is filling (a transient) while the bad data comes
 
 
 class Rig:
@@ -43,9 +43,9 @@ class Rig:
         self.probe.subscribe("/diagnostics", DiagnosticArray)
         self.probe.subscribe("/tank/state_estimate", JointState)
         self.plant = FakePlant(self.probe, T_S, measure=measure, silent=silent)
-        setpoint = self.probe.publisher("/tank/setpoint", Float64, LATCHED)
+        setpoint = self.probe.publisher("/tank/setpoint", Float64, LATCHED_QOS)
         setpoint.publish(Float64(data=SETPOINT))
-        wait_for(lambda: self.plant.connected() and self.probe._subs["/tank/inlet_flow"].get_publisher_count() > 0,
+        wait_for(lambda: self.plant.connected() and self.probe.subscriptions["/tank/inlet_flow"].get_publisher_count() > 0,
                  60, "the estimator and the controller to connect")
         wait_for(lambda: any(s.get("reference_source") == "setpoint" for s in self.probe.statuses("/tank/controller")),
                  30, "the controller to take the setpoint")
@@ -67,7 +67,7 @@ class Rig:
     def assert_running_and_safe(self) -> None:
         assert self.estimator.alive(), self.estimator.output()[-2000:]
         assert self.controller.alive(), self.controller.output()[-2000:]
-        assert_flows_safe(self.plant.commands, initial=K_V * math.sqrt(0.4))
+        assert_flows_safe(self.plant.commands, initial=steady_flow(self.plant.h0))
         for msg in self.probe.messages("/tank/state_estimate"):
             assert all(math.isfinite(v) for v in msg.position), msg
             values = dict(zip(msg.name, msg.position))
@@ -87,7 +87,7 @@ def rig_factory(ros_env, tmp_path):
         r.close()
 
 
-BAD_VALUES = {"nan": math.nan, "+inf": math.inf, "-inf": -math.inf, "negative": -0.3, "above_h_max": 2.5}
+BAD_VALUES = {"nan": math.nan, "+inf": math.inf, "-inf": -math.inf, "negative": -0.3, "above_h_max": H_MAX + 0.5}
 CASES = [*BAD_VALUES, "no_level", "silent"]
 
 
@@ -137,10 +137,10 @@ def test_bad_or_missing_measurements(rig_factory, case):
     assert len(errors) >= 3 and all(s["message"] == "safe input: estimate stale" for s in errors), \
         [(s["level"], s["message"]) for s in window]
     d = float(errors[-1]["disturbance_estimate_m3s"])
-    target = K_V * math.sqrt(SETPOINT) - d  # the open-loop flow that holds the reference
+    target = steady_flow(SETPOINT) - d  # the open-loop flow that holds the reference
     flows = [float(s["inlet_flow_m3s"]) for s in errors]
     steps = [b - a for a, b in zip(flows, flows[1:])]
-    assert all(abs(s) <= 0.01 + 1e-9 for s in steps) and abs(flows[-1] - target) < 1e-6, (flows, target)
+    assert all(abs(s) <= DQ_MAX + TOL for s in steps) and abs(flows[-1] - target) < 1e-6, (flows, target)
 
     # Recovery by itself: fresh estimates, OK diagnostics, the estimate on the true level again.
     after = rig.controller_samples(t_good + 3 * T_S)
@@ -165,7 +165,8 @@ def test_burst_of_10000_measurements_in_one_second(rig_factory, ros_env, tmp_pat
     rig = rig_factory()
     plant = rig.plant
     wait_for(lambda: plant.k >= WARMUP, 60, "the warm-up")
-    burst = start_burst(ros_env, tmp_path, "/tank/level", 10000, 1.0, plant.level)
+    burst = NodeProcess([sys.executable, str(SUPPORT / "burst.py"), "/tank/level", "10000", "1.0", repr(plant.level)],
+                        ros_env, tmp_path / "burst.log", capture=True)
     try:
         wait_for(lambda: "burst start" in burst.lines, 30, "the burst to start")
         k0, t0 = plant.k, time.monotonic()

@@ -15,8 +15,11 @@ from rcl_interfaces.srv import DescribeParameters, ListParameters
 from std_msgs.msg import Float64
 from trajectory_msgs.msg import JointTrajectory
 
-from ros_harness import wait_for
-from test_reliability_support import LATCHED, FakeEstimator, Probe, assert_flows_safe, start_node, stop_all
+from support.fakes import FakeEstimator
+from support.limits import MPC, TANK, assert_flows_safe
+from support.probe import Probe
+from support.processes import start_node, stop_all, wait_for
+from tank_plant.ros.names import LATCHED_QOS
 
 pytestmark = pytest.mark.ros
 
@@ -32,8 +35,8 @@ OUT_OF_RANGE = {
         ("mpc.weight_input_rate", math.inf, "out of range"),
         ("mpc.input_rate_min", 0.01, "input_rate_min <= 0"), ("mpc.input_rate_max", -0.01, "input_rate_min <= 0"),
         ("mpc.input_rate_max", math.nan, "finite"), ("mpc.input_rate_min", -math.inf, "finite"),
-        ("mpc.level_max", 2.5, "tank.height"), ("mpc.level_min", -0.1, "out of range"),
-        ("mpc.level_min", 2.0, "level_min < mpc.level_max"),
+        ("mpc.level_max", TANK.h_max + 0.5, "tank.height"), ("mpc.level_min", -0.1, "out of range"),
+        ("mpc.level_min", MPC.h_max, "level_min < mpc.level_max"),
         ("nmpc.max_iterations", 0, "out of range"), ("nmpc.tolerance", 0.0, "out of range"),
         ("lmpc.tolerance", 1.0, "out of range"), ("lmpc.max_iterations", -1, "out of range"),
         ("estimate_timeout", 0.0, "out of range"), ("estimate_wait", 61.0, "out of range"),
@@ -49,7 +52,7 @@ OUT_OF_RANGE = {
     ],
     "plant": [
         ("command_timeout", 0.0, "out of range"), ("command_timeout", -6.0, "out of range"),
-        ("failsafe_flow", 0.5, "failsafe_flow must lie in"), ("failsafe_flow", -0.1, "out of range"),
+        ("failsafe_flow", TANK.q_max + 0.4, "failsafe_flow must lie in"), ("failsafe_flow", -0.1, "out of range"),
         ("failsafe_flow", math.nan, "out of range"), ("disturbance", 5.0, "out of range"),
         ("disturbance_start", -1.0, "out of range"), ("lockstep.step_timeout", 0.0, "out of range"),
     ],
@@ -68,12 +71,13 @@ INCONSISTENT = {
 #: Read-only parameters (the tank model and the sampling are built from them at start-up),
 #: including the inconsistent ones: q_min > q_max, sample_time <= 0, h_L outside (0, h_max).
 READ_ONLY = {
-    "controller": [("sample_time", 0.0), ("sample_time", -2.0), ("sample_time", 1.0), ("tank.inlet_flow_min", 0.2),
-                   ("tank.inlet_flow_max", 0.05), ("tank.linearisation_level", 2.5),
-                   ("tank.linearisation_level", 0.0), ("tank.height", 1.0), ("nmpc.solver", "ipopt")],
-    "estimator": [("sample_time", 0.0), ("tank.inlet_flow_min", 0.2), ("tank.linearisation_level", -1.0),
+    "controller": [("sample_time", 0.0), ("sample_time", -TANK.T_s), ("sample_time", TANK.T_s / 2),
+                   ("tank.inlet_flow_min", 2 * TANK.q_max), ("tank.inlet_flow_max", TANK.q_max / 2),
+                   ("tank.linearisation_level", TANK.h_max + 0.5), ("tank.linearisation_level", 0.0),
+                   ("tank.height", TANK.h_max / 2), ("nmpc.solver", "ipopt")],
+    "estimator": [("sample_time", 0.0), ("tank.inlet_flow_min", 2 * TANK.q_max), ("tank.linearisation_level", -1.0),
                   ("estimator.initial_covariance_level", 1.0)],
-    "plant": [("sample_time", -1.0), ("tank.inlet_flow_min", 0.2), ("clock_mode", "lockstep"),
+    "plant": [("sample_time", -1.0), ("tank.inlet_flow_min", 2 * TANK.q_max), ("clock_mode", "lockstep"),
               ("initial_level", 1.0), ("noise_std", 0.1), ("stop_time", 10.0)],
 }
 
@@ -188,21 +192,22 @@ def test_running_controller_unchanged_by_rejected_parameters(ros_env, tmp_path):
         probe.subscribe("/diagnostics", DiagnosticArray)
         probe.subscribe("/tank/predicted_level", JointTrajectory)
         estimator = FakeEstimator(probe, 0.2)
-        setpoint = probe.publisher("/tank/setpoint", Float64, LATCHED)
+        setpoint = probe.publisher("/tank/setpoint", Float64, LATCHED_QOS)
         wait_for(lambda: estimator.connected() and setpoint.get_subscription_count() > 0, 60, "the controller")
         setpoint.publish(Float64(data=1.0))
         estimator.start()
         wait_for(lambda: probe.count("/tank/predicted_level") >= 3, 20, "the controller's predictions")
         since = time.monotonic()
-        for values in ({"mpc.horizon": 0}, {"mpc.horizon": 2.5}, {"mpc.level_max": 3.0}, {"sample_time": 0.0},
-                       {"tank.inlet_flow_min": 0.5}, {"mpc.input_rate_max": -1.0}, {"mode": "pid"}):
+        for values in ({"mpc.horizon": 0}, {"mpc.horizon": 2.5}, {"mpc.level_max": TANK.h_max + 1.0},
+                       {"sample_time": 0.0}, {"tank.inlet_flow_min": 5 * TANK.q_max}, {"mpc.input_rate_max": -1.0},
+                       {"mode": "pid"}):
             assert not probe.set_parameters("/tank/controller", values)[0].successful, values
         wait_for(lambda: len(probe.messages("/tank/predicted_level", since)) >= 5, 20, "predictions after")
-        assert {len(m.points) for m in probe.messages("/tank/predicted_level", since)} == {11}
+        assert {len(m.points) for m in probe.messages("/tank/predicted_level", since)} == {MPC.N + 1}
         samples = [s for s in probe.statuses("/tank/controller") if "t_s" in s and s["reference_source"] != "none"]
         assert samples and all(s["status"] == "optimal" and s["mode"] == "nmpc" for s in samples)
         estimator.stop()
-        assert_flows_safe(estimator.commands, initial=0.075 * math.sqrt(0.4))
+        assert_flows_safe(estimator.commands, initial=estimator.initial_flow)
         assert controller.alive()
     finally:
         probe.close()
@@ -215,18 +220,18 @@ def test_running_controller_unchanged_by_rejected_parameters(ros_env, tmp_path):
 BAD_FILES = [
     ("controller", {"mpc": {"horizon": 0}}, "mpc.horizon"),
     ("controller", {"mpc": {"horizon": "ten"}}, "mpc.horizon"),
-    ("controller", {"mpc": {"level_max": 2.5}}, "mpc.level_max"),
+    ("controller", {"mpc": {"level_max": TANK.h_max + 0.5}}, "mpc.level_max"),
     ("controller", {"mode": "pid"}, "mode"),
-    ("controller", {"tank": {"inlet_flow_min": 0.2}}, "tank.inlet_flow_min"),
+    ("controller", {"tank": {"inlet_flow_min": 2 * TANK.q_max}}, "tank.inlet_flow_min"),
     ("controller", {"sample_time": 0.0}, "sample_time"),
     ("estimator", {"sample_time": -2.0}, "sample_time"),
-    ("estimator", {"tank": {"linearisation_level": 2.5}}, "tank.linearisation_level"),
+    ("estimator", {"tank": {"linearisation_level": TANK.h_max + 0.5}}, "tank.linearisation_level"),
     ("estimator", {"stale_after": 0.0}, "stale_after"),
     ("estimator", {"estimator": {"measurement_noise": "big"}}, "estimator.measurement_noise"),
-    ("plant", {"failsafe_flow": 0.5}, "failsafe_flow"),
+    ("plant", {"failsafe_flow": TANK.q_max + 0.4}, "failsafe_flow"),
     ("plant", {"command_timeout": -1.0}, "command_timeout"),
     ("plant", {"clock_mode": "fast"}, "clock_mode"),
-    ("plant", {"initial_level": 3.0}, "initial_level"),
+    ("plant", {"initial_level": TANK.h_max + 1.0}, "initial_level"),
 ]
 
 

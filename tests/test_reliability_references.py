@@ -16,13 +16,15 @@ from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Float64
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from ros_harness import wait_for
-from test_reliability_support import LATCHED, FakeEstimator, Probe, assert_flows_safe, start_node, stop_all
+from support.fakes import FakeEstimator
+from support.limits import MPC, WARN, assert_flows_safe
+from support.probe import Probe
+from support.processes import start_node, stop_all, wait_for
+from tank_plant.ros.names import LATCHED_QOS
 
 pytestmark = pytest.mark.ros
 
-T_S = 0.2
-WARN = 1
+T_S = 0.2  # the controller's sample time in these tests [s]
 GOOD = 0.6
 
 
@@ -42,8 +44,8 @@ class ControllerRig:
         self.probe = Probe(env)
         self.probe.subscribe("/diagnostics", DiagnosticArray)
         self.estimator = FakeEstimator(self.probe, T_S)
-        self.setpoint = self.probe.publisher("/tank/setpoint", Float64, LATCHED)
-        self.trajectory = self.probe.publisher("/tank/reference_trajectory", JointTrajectory, LATCHED)
+        self.setpoint = self.probe.publisher("/tank/setpoint", Float64, LATCHED_QOS)
+        self.trajectory = self.probe.publisher("/tank/reference_trajectory", JointTrajectory, LATCHED_QOS)
         wait_for(lambda: self.estimator.connected() and self.setpoint.get_subscription_count() > 0
                  and self.trajectory.get_subscription_count() > 0, 60, "the controller to connect")
         self.estimator.start()
@@ -79,7 +81,7 @@ class ControllerRig:
 
     def check(self) -> None:
         assert self.controller.alive(), self.controller.output()[-2000:]
-        assert_flows_safe(self.estimator.commands, initial=0.075 * math.sqrt(0.4))
+        assert_flows_safe(self.estimator.commands, initial=self.estimator.initial_flow)
         solved = [s["status"] for s in self.samples() if s["reference_source"] != "none"]
         assert solved and all(status == "optimal" for status in solved), solved
 
@@ -106,8 +108,10 @@ def test_non_finite_setpoint_rejected(rig):
 
 
 def test_setpoint_outside_level_bounds_clamped(rig):
-    rig.send_bad(lambda: rig.setpoint.publish(Float64(data=2.5)), "clipped into the level bounds", keep=2.0)
-    rig.send_bad(lambda: rig.setpoint.publish(Float64(data=-1.0)), "clipped into the level bounds", keep=0.0)
+    rig.send_bad(lambda: rig.setpoint.publish(Float64(data=MPC.h_max + 0.5)), "clipped into the level bounds",
+                 keep=MPC.h_max)
+    rig.send_bad(lambda: rig.setpoint.publish(Float64(data=MPC.h_min - 1.0)), "clipped into the level bounds",
+                 keep=MPC.h_min)
     rig.check()
 
 
@@ -135,6 +139,6 @@ def test_trajectory_with_a_bad_point_rejected(rig):
     rig.send_bad(lambda: rig.trajectory.publish(trajectory([(0.0, [0.5]), (5.0, [])])),
                  "without a finite positions[0]", keep=GOOD)
     # a good trajectory after the bad ones is taken, clipped where it leaves the bounds
-    rig.send_bad(lambda: rig.trajectory.publish(trajectory([(0.0, [2.7]), (3600.0, [0.5])])),
-                 "clipped into the level bounds", keep=2.0)
+    rig.send_bad(lambda: rig.trajectory.publish(trajectory([(0.0, [MPC.h_max + 0.7]), (3600.0, [0.5])])),
+                 "clipped into the level bounds", keep=MPC.h_max)
     rig.check()

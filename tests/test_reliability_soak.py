@@ -1,8 +1,8 @@
 """Soak: the whole stack through the run script in lockstep for hours of plant time, with a
 random piecewise-constant reference (a new level every 10 minutes), measurement noise and an
 inflow disturbance step. Asserts: the run finishes, every node's memory (RSS) at the end is
-within 10 % of its RSS after warm-up, no constraint is violated (inlet flow in [0, 0.1] m^3/s,
-steps <= 0.01 m^3/s per sample, level in [0, h_max]), every sample was solved or handled by
+within 10 % of its RSS after warm-up, no constraint is violated (inlet flow in [q_min, q_max],
+steps within the rate limit per sample, level in [0, h_max]), every sample was solved or handled by
 a reported fallback.
 
 Default: 2 h of plant time (3 600 samples, ~2 min). The full 24 h (43 200 samples, ~20 min):
@@ -23,13 +23,14 @@ import psutil
 import pytest
 from std_msgs.msg import Float64
 
-from ros_harness import NodeProcess, wait_for
-from test_reliability_support import DQ_MAX, H_MAX, Q_MAX, Q_MIN, TOL, Probe
+from support.limits import DQ_MAX, H_MAX, Q_MAX, Q_MIN, T_S, TOL
+from support.probe import Probe
+from support.processes import NodeProcess, wait_for
+from tank_bringup_scripts.scenario import paper_scenario
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 HOURS = float(os.environ.get("TANK_SOAK_HOURS", "2"))
-T_S = 2.0
 STEP = 600.0  # a new reference level every 10 minutes of plant time
 WARMUP = 0.1  # the first 10 % of the samples
 GROWTH = 0.10
@@ -40,7 +41,7 @@ def test_soak_lockstep(ros_env, tmp_path):
     samples = int(round(duration / T_S))
     rng = np.random.default_rng(20240601)
     times = [STEP * i for i in range(1, int(duration // STEP))]
-    levels = [0.4] + [round(float(v), 3) for v in rng.uniform(0.3, 1.8, size=len(times))]
+    levels = [paper_scenario().initial_level] + [round(float(v), 3) for v in rng.uniform(0.3, 1.8, size=len(times))]
     bag = tmp_path / "bag"
     argv = [sys.executable, "-m", "tank_bringup_scripts.run", "--mode", "nmpc", "--clock", "lockstep",
             "--duration", str(duration), "--bag", str(bag), "--domain-id", ros_env["ROS_DOMAIN_ID"], "--quiet",

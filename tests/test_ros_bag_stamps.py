@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import signal
 import sys
-import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -15,8 +14,11 @@ import yaml
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
-from ros_harness import NodeProcess, wait_for
-from tank_plant.model import load_tank_parameters
+from support.limits import CONTROLLER_DEFAULTS, T_S
+from support.probe import Probe
+from support.processes import NodeProcess, wait_for
+from tank_bringup_scripts.scenario import paper_scenario
+from tank_plant.modes import MODES
 
 pytestmark = pytest.mark.ros
 
@@ -25,19 +27,6 @@ NS = "/tank"
 #: status per sample of the plant and of the controller.
 PER_SAMPLE = ("level", "true_level", "applied_inlet_flow", "state_estimate", "level_estimate",
               "disturbance_estimate", "inlet_flow", "predicted_level")
-
-
-def run(env: dict, tmp_path: Path, clock: str, duration: float, extra: list[str] = ()) -> Path:
-    bag = tmp_path / "bag"
-    argv = [sys.executable, "-m", "tank_bringup_scripts.run", "--mode", "nmpc", "--clock", clock,
-            "--duration", str(duration), "--bag", str(bag), "--domain-id", env["ROS_DOMAIN_ID"], "--quiet", *extra]
-    process = NodeProcess(argv, env, tmp_path / "run.log")
-    try:
-        code = process.wait(120)
-    finally:
-        process.stop()
-    assert code == 0 and "run finished" in process.output(), process.output()[-3000:]
-    return bag
 
 
 def read_mcap(bag: Path) -> dict[str, list[tuple[int, int, object]]]:
@@ -56,14 +45,14 @@ def read_mcap(bag: Path) -> dict[str, list[tuple[int, int, object]]]:
     return out
 
 
-def test_lockstep_bag_logs_every_sample_at_t_k(ros_env, tmp_path):
-    T_s = load_tank_parameters().T_s
-    T_ns = round(T_s * 1e9)
-    samples = 30
-    wall_start = time.time_ns()
-    bag = run(ros_env, tmp_path, "lockstep", samples * T_s)
-    wall_end = time.time_ns()
-    topics = read_mcap(bag)
+@pytest.mark.parametrize("mode", MODES)
+def test_lockstep_bag_logs_every_sample_at_t_k(lockstep_runs, mode):
+    """The first lockstep run of the paper's scenario of each mode (the session's ``lockstep_runs``)."""
+    run = lockstep_runs[mode][0]
+    T_ns = round(T_S * 1e9)
+    samples = round(paper_scenario().duration / T_S)
+    wall_start, wall_end = run["wall_start"], run["wall_end"]
+    topics = read_mcap(run["bag"])
     grid = [k * T_ns for k in range(samples)]
     per_sample = {name: topics[f"{NS}/{name}"] for name in PER_SAMPLE}
     per_sample["/diagnostics (plant)"] = topics[f"diagnostics:{NS}/plant"]
@@ -90,10 +79,9 @@ def test_realtime_bag_logs_each_message_at_its_publish_time(ros_env, tmp_path):
     applied_inlet_flow), within the loop's latency (at most estimate_wait + a solve)."""
     from std_msgs.msg import Float64
 
-    from test_reliability_support import Probe
     from tank_plant.ros.names import DATA_QOS
 
-    T_s = 0.5
+    T_s = 0.5  # this run's sample time [s], shorter than tank.yaml's
     params = tmp_path / "fast.yaml"
     params.write_text(yaml.safe_dump({"/**": {"ros__parameters": {"sample_time": T_s}}}))
     probe = Probe(ros_env, name="stamp_probe")
@@ -122,7 +110,7 @@ def test_realtime_bag_logs_each_message_at_its_publish_time(ros_env, tmp_path):
     heard = [(log, msg.data) for log, _, msg in flows if log >= min(seen)]
     assert len(heard) >= 4 and all(seen.get(log) == data for log, data in heard), (heard, sorted(seen.items()))
     t_k = [log for log, _, _ in topics[f"{NS}/applied_inlet_flow"]]
-    latency_bound = 0.5 + 0.25  # estimate_wait [s] + a solve
+    latency_bound = CONTROLLER_DEFAULTS["estimate_wait"] + 0.25  # [s]: estimate_wait + a solve
     delays, samples = [], set()
     for log, _, _ in flows:
         if not t_k[0] <= log <= t_k[-1] + T_s:

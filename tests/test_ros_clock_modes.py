@@ -8,16 +8,19 @@ import time
 import numpy as np
 import pytest
 
-from ros_harness import Echo, NodeProcess, start_stack, stop_all, wait_for
+from support.limits import DQ_MAX, MPC, Q_MAX, Q_MIN, T_S, TOL
+from support.processes import Echo, NodeProcess, stop_all, wait_for
+from support.stacks import start_stack
 from tank_bringup_scripts.closed_loop import ClosedLoopResult
+from tank_bringup_scripts.scenario import paper_scenario
 
 pytestmark = pytest.mark.ros
 
-WINDOW = 20.0  # wall seconds
+WINDOW = 10 * T_S  # wall seconds: 10 samples
 
 
 def test_realtime_one_command_per_sample(ros_env, tmp_path, stop_at_teardown):
-    """Plant clock_mode realtime, the other nodes on wall time: 10 +- 1 commands in 20 s."""
+    """Plant clock_mode realtime, the other nodes on wall time: 10 +- 1 commands in 10 samples' time."""
     echo = Echo(["/tank/inlet_flow:std_msgs/msg/Float64", "/tank/state_estimate:sensor_msgs/msg/JointState"],
                 ros_env, tmp_path / "echo.log")
     stop_at_teardown.append(echo)
@@ -47,14 +50,14 @@ def test_realtime_one_command_per_sample(ros_env, tmp_path, stop_at_teardown):
     gaps = np.diff(walls)
     print(f"realtime: {count} inlet_flow messages in {WINDOW:.0f} s of wall time; gaps {np.round(gaps, 3).tolist()}")
     assert 9 <= count <= 11
-    assert np.all(np.abs(gaps - 2.0) < 0.5), gaps
+    assert np.all(np.abs(gaps - T_S) < 0.5), gaps
     flows = [r["data"]["data"] for r in echo.messages("/tank/inlet_flow")]
-    assert all(0.0 <= u <= 0.1 for u in flows)
+    assert all(Q_MIN <= u <= Q_MAX for u in flows)
 
 
 def test_run_script_accelerated(ros_env, tmp_path):
     """``run --clock accelerated --rate 10 --duration 60``: every sample in the CSV, the tank
-    at its initial steady state (0.4 m, the reference until the step at 50 s) from the start."""
+    at its initial steady state (the paper's h(0), the reference until its first step) from the start."""
     bag, csv = tmp_path / "bag", tmp_path / "run.csv"
     argv = [sys.executable, "-m", "tank_bringup_scripts.run", "--mode", "nmpc", "--scenario", "paper",
             "--clock", "accelerated", "--rate", "10", "--duration", "60", "--bag", str(bag), "--csv", str(csv),
@@ -67,7 +70,11 @@ def test_run_script_accelerated(ros_env, tmp_path):
     assert code == 0, run.output()[-4000:]
     result = ClosedLoopResult.read_csv(csv)
     print(f"accelerated: samples at t = {result.t.tolist()}; levels {np.round(result.level[:5], 4).tolist()}")
-    np.testing.assert_array_equal(result.t, 2.0 * np.arange(30))
-    # the preview starts the ramp 9 samples ahead of the step at 50 s: the level holds until then
-    assert np.all(np.abs(result.level[result.t <= 32.0] - 0.4) < 1e-3), result.level
-    assert np.all(np.abs(np.diff(result.inlet_flow)) <= 0.01 + 1e-9)
+    np.testing.assert_array_equal(result.t, T_S * np.arange(round(60 / T_S)))
+    # the preview (N samples: t + (N - 1)*T_s) starts the ramp N - 1 samples ahead of the first step: the level
+    # holds until then
+    paper = paper_scenario()
+    first_step = paper.reference.times[1]
+    holding = result.t <= first_step - (MPC.N - 1) * T_S
+    assert holding.sum() >= 10 and np.all(np.abs(result.level[holding] - paper.initial_level) < 1e-3), result.level
+    assert np.all(np.abs(np.diff(result.inlet_flow)) <= DQ_MAX + TOL)

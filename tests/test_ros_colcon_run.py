@@ -14,7 +14,9 @@ from pathlib import Path
 
 import pytest
 
-from ros_harness import DOMAIN_VARIABLES, PACKAGES, REPO, Echo, NodeProcess, RosClient, stop_all, wait_for
+from support.limits import Q_MAX, Q_MIN, T_S
+from support.probe import Probe
+from support.processes import DOMAIN_VARIABLES, PACKAGES, REPO, Echo, NodeProcess, stop_all, wait_for
 
 pytestmark = pytest.mark.ros
 
@@ -128,14 +130,14 @@ def test_controller_from_a_fresh_shell_publishes(colcon_install, ros2_pkg, ros_e
 
     controller = _executable(ros2_pkg, "tank_mpc", "controller")
     params = [_config(ros2_pkg, "tank_plant", "tank.yaml"), _config(ros2_pkg, "tank_mpc", "controller.yaml")]
-    client = RosClient(ros_env)
+    client = Probe(ros_env)
     try:
         modes: list[str] = []
-        client.node.create_subscription(String, "/tank/controller_mode", lambda m: modes.append(m.data), LATCHED_QOS)
+        client.subscribe("/tank/controller_mode", String, LATCHED_QOS, callback=lambda m: modes.append(m.data))
         process = _run_in_fresh_shell(colcon_install, [controller, "--ros-args", "--params-file", params[0],
                                                        "--params-file", params[1]], ros_env, tmp_path / "controller.log")
         stop_at_teardown.append(process)
-        client.spin_until(lambda: modes or not process.alive(), 60, "the controller's latched controller_mode")
+        wait_for(lambda: modes or not process.alive(), 60, "the controller's latched controller_mode")
         assert modes == ["nmpc"], process.output()
         assert process.alive(), process.output()
         cmdline = open(f"/proc/{process.pid}/cmdline").read().split("\0")
@@ -146,8 +148,8 @@ def test_controller_from_a_fresh_shell_publishes(colcon_install, ros2_pkg, ros_e
 
 
 def test_the_installed_nodes_close_the_loop(colcon_install, ros2_pkg, ros_env, tmp_path, stop_at_teardown):
-    """controller, estimator and a lockstep plant stopping at 20 s, each started from a fresh shell
-    as ``ros2 run`` starts it: 10 commands on /tank/inlet_flow, within the input bounds."""
+    """controller, estimator and a lockstep plant stopping after 10 samples, each started from a fresh
+    shell as ``ros2 run`` starts it: 10 commands on /tank/inlet_flow, within the input bounds."""
     echo = Echo(["/tank/inlet_flow:std_msgs/msg/Float64"], ros_env, tmp_path / "echo.log")
     stop_at_teardown.append(echo)
     wait_for(echo.ready, 30, "the echo")
@@ -159,7 +161,7 @@ def test_the_installed_nodes_close_the_loop(colcon_install, ros2_pkg, ros_env, t
         wait_for(lambda: echo.matched("/tank/inlet_flow") or not nodes[0].alive(), 60, "the controller's publisher")
         assert all(p.alive() for p in nodes), nodes[0].output() + nodes[1].output()
         plant = _run_in_fresh_shell(colcon_install, [_executable(ros2_pkg, "tank_plant", "plant"), "--ros-args", "-p",
-                                                     "clock_mode:=lockstep", "-p", "stop_time:=20.0"],
+                                                     "clock_mode:=lockstep", "-p", f"stop_time:={10 * T_S}"],
                                     ros_env, tmp_path / "plant.log")
         nodes.append(plant)
         assert plant.wait(60) == 0, plant.output()
@@ -168,6 +170,6 @@ def test_the_installed_nodes_close_the_loop(colcon_install, ros2_pkg, ros_env, t
     finally:
         echo.stop()
         stop_all(nodes)
-    assert "stop_time reached at t = 20.0 s after 10 samples" in plant.output()
+    assert f"stop_time reached at t = {10 * T_S} s after 10 samples" in plant.output()
     flows = [r["data"]["data"] for r in echo.messages("/tank/inlet_flow")]
-    assert len(flows) == 10 and all(0.0 <= u <= 0.1 for u in flows), flows
+    assert len(flows) == 10 and all(Q_MIN <= u <= Q_MAX for u in flows), flows

@@ -2,95 +2,47 @@
 records a complete bag (rosbags-readable, MCAP, stamped by sample) that report.py turns
 into the figure and the metrics table.
 
-Each mode runs twice, each run in its own ROS domain (4 runs, ~10 s each); the first
-run of each mode also has an Echo process subscribed to every topic of the stack."""
+Each mode runs twice, each run in its own ROS domain (the session's ``lockstep_runs``,
+conftest.py, shared with test_ros_bag_stamps); the first run of each mode also has an Echo
+process subscribed to every topic of the stack."""
 from __future__ import annotations
 
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
+from rclpy.expand_topic_name import expand_topic_name
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
-from ros_harness import Echo, NodeProcess, next_domain_id, ros_environment, wait_for
-from tank_bringup_scripts.closed_loop import ClosedLoopResult, run_closed_loop
+from support.limits import T_S
+from support.runs import NS, TYPES
+from tank_bringup_scripts.closed_loop import ClosedLoopResult
 from tank_bringup_scripts.scenario import paper_scenario
-from tank_estimator.filters import load_estimator_tuning
 from tank_mpc.settings import load_mpc_settings
 from tank_plant.model import load_tank_parameters
-from rclpy.expand_topic_name import expand_topic_name
-from tank_plant.ros.names import STACK_TOPICS
+from tank_plant.modes import MODES
+
 pytestmark = pytest.mark.ros
 
-MODES = ("nmpc", "lmpc")
-NS = "/tank"
-SAMPLES = 200  # 400 s / 2 s
+DURATION = paper_scenario().duration  # [s]
+SAMPLES = round(DURATION / T_S)
+T_S_NS = round(T_S * 1e9)
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 #: Published once per sample in lockstep: plant (3), estimator (3), controller (2), /clock.
 PER_SAMPLE = ("level", "true_level", "applied_inlet_flow", "state_estimate", "level_estimate",
               "disturbance_estimate", "inlet_flow", "predicted_level")
-TYPES = {expand_topic_name(name, "probe", NS): type_name for name, type_name, _ in STACK_TOPICS}
-
-
-def run_lockstep(mode: str, workdir: Path, echo: bool) -> dict:
-    env = ros_environment(next_domain_id())
-    workdir.mkdir(parents=True)
-    bag, csv = workdir / "bag", workdir / "run.csv"
-    echo_process = None
-    if echo:
-        echo_process = Echo([f"{topic}:{type_name}" for topic, type_name in TYPES.items()], env, workdir / "echo.log")
-        try:
-            wait_for(echo_process.ready, 30, "the echo process")
-        except AssertionError:
-            echo_process.stop()
-            raise
-    argv = [sys.executable, "-m", "tank_bringup_scripts.run", "--mode", mode, "--scenario", "paper",
-            "--clock", "lockstep", "--duration", "400", "--bag", str(bag), "--csv", str(csv),
-            "--domain-id", env["ROS_DOMAIN_ID"], "--namespace", NS, "--quiet"]
-    if echo:  # the plant starts only once the echo is connected too, so the echo sees every sample
-        argv += ["--wait-for-subscriber", "topic_echo"]
-    run = NodeProcess(argv, env, workdir / "run.log")
-    start = time.monotonic()
-    try:
-        code = run.wait(180)
-    finally:
-        run.stop()
-        if echo_process is not None:
-            # the recorder has every message once the run is over; give the echo a moment too
-            try:
-                wait_for(lambda: len(echo_process.messages(expand_topic_name("true_level", "probe", NS))) >= SAMPLES
-                         or not echo_process.alive(), 5, "the echo to see every sample")
-            except AssertionError:
-                pass  # test_bag_counts_equal_what_an_echo_saw reports the difference
-            echo_process.stop()
-    wall = time.monotonic() - start
-    print(f"lockstep {mode}: {wall:.1f} s wall (run script, incl. start-up and CSV)")
-    assert code == 0, f"run script failed ({code}):\n{run.output()[-4000:]}"
-    assert "run finished" in run.output()
-    counts = None
-    if echo_process is not None:
-        counts = {}
-        for record in echo_process.messages():
-            counts[record["topic"]] = counts.get(record["topic"], 0) + 1
-    return {"bag": bag, "csv": csv, "wall": wall, "echo_counts": counts, "log": run.output()}
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    base = tmp_path_factory.mktemp("lockstep")
-    out = {mode: [run_lockstep(mode, base / f"{mode}_{i}", echo=(i == 0)) for i in range(2)] for mode in MODES}
-    print("lockstep wall times: " + ", ".join(f"{m} {r['wall']:.1f} s" for m, rs in out.items() for r in rs))
-    return out
+def runs(lockstep_runs):
+    return lockstep_runs
 
 
 @pytest.fixture(scope="module")
-def offline():
-    params, settings, tuning = load_tank_parameters(), load_mpc_settings(), load_estimator_tuning()
-    return {mode: run_closed_loop(mode, paper_scenario(), params, settings, tuning) for mode in MODES}
+def offline(offline_paper):
+    return offline_paper
 
 
 def bag_values(bag: Path, topic: str) -> list[tuple[int, object]]:
@@ -106,7 +58,7 @@ def test_lockstep_csv_equals_offline(runs, offline, mode):
     ros = ClosedLoopResult.read_csv(runs[mode][0]["csv"], mode)
     ref = offline[mode]
     assert len(ros.t) == SAMPLES
-    np.testing.assert_array_equal(ros.t, 2.0 * np.arange(SAMPLES))
+    np.testing.assert_array_equal(ros.t, T_S * np.arange(SAMPLES))
     diff = np.abs(ros.inlet_flow - ref.inlet_flow)
     print(f"{mode}: largest |inlet flow ROS - offline| = {diff.max():.3e} m^3/s")
     assert diff.max() <= 1e-9, f"sample {int(diff.argmax())}: {ros.inlet_flow[diff.argmax()]} vs {ref.inlet_flow[diff.argmax()]}"
@@ -149,9 +101,9 @@ def test_bag_metadata(runs, mode):
     assert types == TYPES
     counts = {t["topic_metadata"]["name"]: t["message_count"] for t in info["topics_with_message_count"]}
     assert info["message_count"] == sum(counts.values())
-    # sim time: the bag spans the 200 samples 0..398 s, not the wall epoch
+    # sim time: the bag spans the samples t_0 = 0 .. t_{SAMPLES-1}, not the wall epoch
     assert info["starting_time"]["nanoseconds_since_epoch"] == 0
-    assert info["duration"]["nanoseconds"] == 398_000_000_000
+    assert info["duration"]["nanoseconds"] == (SAMPLES - 1) * T_S_NS
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -167,10 +119,10 @@ def test_bag_counts_types_and_stamps(runs, mode):
     assert counts[expand_topic_name("controller_mode", "probe", NS)] == 1
     assert counts[expand_topic_name("setpoint", "probe", NS)] == 0  # the paper reference has 3 breakpoints: a trajectory
     assert min(stamps) >= 0
-    assert max(stamps) <= 400_000_000_000, f"stamp {max(stamps)} ns is not sim time"
+    assert max(stamps) <= round(DURATION * 1e9), f"stamp {max(stamps)} ns is not sim time"
     # /clock: once per sample (plus repeats while a command is awaited), every t_k once in order
     clock = [msg.clock.sec * 10**9 + msg.clock.nanosec for _, msg in bag_values(bag, "/clock")]
-    assert sorted(set(clock)) == [k * 2_000_000_000 for k in range(SAMPLES)]
+    assert sorted(set(clock)) == [k * T_S_NS for k in range(SAMPLES)]
     assert clock == sorted(clock)
     assert counts["/clock"] == len(clock) >= SAMPLES
     # stamped by sample, in both runs: the k-th message of every per-sample topic at t_k = k*T_s exactly
@@ -180,7 +132,7 @@ def test_bag_counts_types_and_stamps(runs, mode):
             for connection, stamp, _ in reader.messages([c for c in reader.connections if c.topic in times]):
                 times[connection.topic].append(stamp)
         for topic, stamps in times.items():
-            assert stamps == [k * 2_000_000_000 for k in range(SAMPLES)], (run["bag"], topic)
+            assert stamps == [k * T_S_NS for k in range(SAMPLES)], (run["bag"], topic)
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -199,11 +151,11 @@ def test_bag_diagnostics_one_status_per_sample(runs, mode):
 
     bag = runs[mode][0]["bag"]
     controller = [s for s in statuses(bag, "/tank/controller") if "t_s" in s]
-    assert [float(s["t_s"]) for s in controller] == [2.0 * k for k in range(SAMPLES)]
+    assert [float(s["t_s"]) for s in controller] == [T_S * k for k in range(SAMPLES)]
     assert {s["mode"] for s in controller} == {mode}
     assert all(s["status"] == "optimal" for s in controller), {s["status"] for s in controller}
     plant = statuses(bag, "/tank/plant")
-    assert [float(s["sim_time_s"]) for s in plant] == [2.0 * k for k in range(SAMPLES)]
+    assert [float(s["sim_time_s"]) for s in plant] == [T_S * k for k in range(SAMPLES)]
 
 
 def test_report_on_both_bags(runs, offline, tmp_path, capsys):
@@ -220,7 +172,7 @@ def test_report_on_both_bags(runs, offline, tmp_path, capsys):
             for line in out.splitlines() if line.startswith("| ") and not line.startswith("| metric")}
     assert rows["constraint violations [samples]"] == ["0", "0"]
     iae = [float(v) for v in rows["IAE [m s]"]]
-    assert all(0 < v < 400 for v in iae)
+    assert all(0 < v < DURATION for v in iae)
     # the same figures of merit as the offline loop (all but the solve times)
     params, settings = load_tank_parameters(), load_mpc_settings()
     expected = metrics_table({m: compute_metrics(r.t, r.reference, r.level, r.inlet_flow, r.solve_time, params,

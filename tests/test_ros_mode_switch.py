@@ -8,22 +8,23 @@ import math
 
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
-from rcl_interfaces.srv import GetParameters, SetParameters
-from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64, String
 
-from ros_harness import RosClient, start_stack, stop_all
+from support.limits import DQ_MAX as RATE_LIMIT
+from support.limits import Q_MAX, Q_MIN
+from support.limits import TOL as TOLERANCE
+from support.probe import Probe
+from support.processes import stop_all, wait_for
+from support.stacks import start_stack
 
 pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning")]
 
-RATE_LIMIT = 0.01  # mpc.input_rate_min/max [m^3/s per sample]
-TOLERANCE = 1e-9
-SETPOINT = 1.0  # from the steady state at 0.4 m: a ramp up, saturation, then the flow comes down
+SETPOINT = 1.0  # from the steady state at h_L: a ramp up, saturation, then the flow comes down
 
 
 def test_switch_nmpc_lmpc_nmpc_at_run_time(ros_env, tmp_path):
-    client = RosClient(ros_env)
+    client = Probe(ros_env)
     samples: list[dict] = []  # the controller's per-sample status values
     idle: list[dict] = []
     flows: list[float] = []
@@ -41,50 +42,47 @@ def test_switch_nmpc_lmpc_nmpc_at_run_time(ros_env, tmp_path):
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, reliable)
     node.create_subscription(Float64, "/tank/inlet_flow", lambda m: flows.append(m.data), reliable)
     node.create_subscription(String, "/tank/controller_mode", lambda m: modes.append(m.data), latched)
-    set_client = node.create_client(SetParameters, "/tank/controller/set_parameters")
-    get_client = node.create_client(GetParameters, "/tank/controller/get_parameters")
 
     def set_mode(value):
-        request = SetParameters.Request(parameters=[Parameter("mode", value=value).to_parameter_msg()])
-        (result,) = client.call(set_client, request).results
+        (result,) = client.set_parameters("/tank/controller", {"mode": value})
         return result
 
     def get_mode():
-        return client.call(get_client, GetParameters.Request(names=["mode"])).values[0].string_value
+        return client.get_parameters("/tank/controller", ["mode"])["mode"]
 
     def connected(processes):
         def ready():
             for p in processes:
                 assert p.alive(), p.output()[-3000:]
             return any(v.get("estimate_connected") == "True" and v.get("reference_source") == "setpoint" for v in idle)
-        client.spin_until(ready, 60, "the controller to have its setpoint and estimates")
+        wait_for(ready, 60, "the controller to have its setpoint and estimates")
 
     stack = []
     try:
         # the valve holds the initial flow until the first command (the accelerated plant
         # does not wait for its controller)
-        stack = start_stack(ros_env, tmp_path, rate=10.0, plant={"initial_level": 0.4, "command_timeout": 1000.0},
+        stack = start_stack(ros_env, tmp_path, rate=10.0, plant={"command_timeout": 1000.0},
                             reference={"scenario.reference_times": [0.0], "scenario.reference_levels": [SETPOINT]},
                             before_plant=connected)
 
         def count(mode=None):
             return sum(1 for s in samples if mode is None or s["mode"] == mode)
-        client.spin_until(lambda: count() >= 3, 60, "3 samples")
+        wait_for(lambda: count() >= 3, 60, "3 samples")
         assert get_mode() == "nmpc"
         result = set_mode("lmpc")
         assert result.successful, result.reason
-        client.spin_until(lambda: count("lmpc") >= 8, 30, "8 LMPC samples")
+        wait_for(lambda: count("lmpc") >= 8, 30, "8 LMPC samples")
         assert get_mode() == "lmpc"
         result = set_mode("nmpc")
         assert result.successful, result.reason
         switched_back = len(samples)
-        client.spin_until(lambda: len(samples) - switched_back >= 4 and samples[-1]["mode"] == "nmpc", 30,
+        wait_for(lambda: len(samples) - switched_back >= 4 and samples[-1]["mode"] == "nmpc", 30,
                           "4 NMPC samples after the switch back")
         rejected = set_mode("foo")
         before_foo = len(samples)
         assert get_mode() == "nmpc"
-        client.spin_until(lambda: len(samples) - before_foo >= 4, 30, "4 samples after 'foo'")
-        client.spin_until(lambda: len(flows) >= len(samples) and len(modes) >= 3, 5, "every command")
+        wait_for(lambda: len(samples) - before_foo >= 4, 30, "4 samples after 'foo'")
+        wait_for(lambda: len(flows) >= len(samples) and len(modes) >= 3, 5, "every command")
         for p in stack:
             assert p.alive(), p.output()[-3000:]
     finally:
@@ -122,5 +120,5 @@ def test_switch_nmpc_lmpc_nmpc_at_run_time(ros_env, tmp_path):
     assert all(abs(steps[i - 1]) <= RATE_LIMIT + TOLERANCE for i in around if i >= 1)
     assert max(abs(d) for d in steps) <= RATE_LIMIT + TOLERANCE
     # the loop really moved the flow while switching: the ramp up and the way down
-    assert max(flows) >= 0.09 and any(d < -1e-4 for d in steps[first_lmpc:])
-    assert all(math.isfinite(u) and 0.0 <= u <= 0.1 for u in flows)
+    assert max(flows) >= 0.9 * Q_MAX and any(d < -1e-4 for d in steps[first_lmpc:])
+    assert all(math.isfinite(u) and Q_MIN <= u <= Q_MAX for u in flows)

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import yaml
 
-from ros_harness import NodeProcess, next_domain_id, ros_environment
+from support.limits import T_S
+from support.processes import NodeProcess, ros_environment
 from tank_bringup_scripts.closed_loop import ClosedLoopResult
 
 pytestmark = pytest.mark.ros
@@ -23,7 +24,7 @@ def test_failing_solver_same_flows_offline_and_through_the_graph(tmp_path, mode)
     params_file = tmp_path / "failing.yaml"
     params_file.write_text(yaml.safe_dump({"/**": {"ros__parameters": {"nmpc": {"max_iterations": 1}}}}))
     common = ["--mode", mode, "--params-file", str(params_file), "--duration", str(DURATION)]
-    env = ros_environment(next_domain_id())
+    env = ros_environment()
     offline_csv, ros_csv = tmp_path / "offline.csv", tmp_path / "ros.csv"
     simulate = NodeProcess([sys.executable, "-m", "tank_bringup_scripts.simulate", *common, "--csv", str(offline_csv)],
                            env, tmp_path / "simulate.log")
@@ -37,7 +38,7 @@ def test_failing_solver_same_flows_offline_and_through_the_graph(tmp_path, mode)
         simulate.stop()
         run.stop()
     offline, ros = ClosedLoopResult.read_csv(offline_csv), ClosedLoopResult.read_csv(ros_csv)
-    assert len(ros.t) == len(offline.t) == int(DURATION / 2.0)
+    assert len(ros.t) == len(offline.t) == round(DURATION / T_S)
     statuses = [s["status"] for s in _statuses(tmp_path / "bag")]
     assert any(s.startswith("fallback") for s in statuses), "the solver never failed: the test tests nothing"
     difference = np.max(np.abs(ros.inlet_flow - offline.inlet_flow))

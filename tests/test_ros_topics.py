@@ -7,10 +7,16 @@ import math
 
 import pytest
 
-from ros_harness import STACK_NODES as NODES
-from ros_harness import Echo, RosClient, start_node, start_stack, stop_all, wait_for
 from rclpy.expand_topic_name import expand_topic_name
+
+from support.limits import H_MAX, MPC, Q_MAX, Q_MIN, T_S
+from support.probe import Probe
+from support.processes import Echo, start_node, stop_all, wait_for
+from support.stacks import STACK_NODES as NODES
+from support.stacks import start_stack
+from tank_bringup_scripts.scenario import paper_scenario
 from tank_plant.ros.names import STACK_TOPICS
+
 pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning")]
 
 RATE = 10.0  # accelerated plant: sim seconds per wall second (the default)
@@ -64,24 +70,26 @@ def test_topics_types_units_and_sample_clock(ros_env, tmp_path, stop_at_teardown
         return [r["data"] for r in echo.messages(topic)]
 
     for topic in ("level", "true_level", "level_estimate"):
-        assert all(0.0 <= d["data"] <= 2.0 for d in data(f"/tank/{topic}")), topic
+        assert all(0.0 <= d["data"] <= H_MAX for d in data(f"/tank/{topic}")), topic
     for topic in ("inlet_flow", "applied_inlet_flow"):
-        assert all(0.0 <= d["data"] <= 0.1 for d in data(f"/tank/{topic}")), topic
-    assert all(abs(d["data"]) <= 0.1 for d in data("/tank/disturbance_estimate"))
+        assert all(Q_MIN <= d["data"] <= Q_MAX for d in data(f"/tank/{topic}")), topic
+    assert all(abs(d["data"]) <= Q_MAX for d in data("/tank/disturbance_estimate"))
 
     for msg in data("/tank/state_estimate"):
         assert msg["name"] in (ESTIMATE_NAMES, ESTIMATE_NAMES[:4])
         assert len(msg["position"]) == len(msg["name"])
         assert msg["velocity"] == [] and msg["effort"] == []
         est = dict(zip(msg["name"], msg["position"]))
-        assert 0.0 <= est["nonlinear.level"] <= 2.0 and 0.0 <= est["linear.level"] <= 2.0
+        assert 0.0 <= est["nonlinear.level"] <= H_MAX and 0.0 <= est["linear.level"] <= H_MAX
         assert msg["header"]["stamp"]["sec"] < 10_000  # sim time, not the wall epoch
     assert data("/tank/state_estimate")[-1]["name"] == ESTIMATE_NAMES
 
     (trajectory,) = data("/tank/reference_trajectory")  # latched, published once
     assert trajectory["joint_names"] == ["level"]
-    assert [p["positions"] for p in trajectory["points"]] == [[0.4], [1.6], [0.4]]
-    assert [p["time_from_start"]["sec"] + p["time_from_start"]["nanosec"] * 1e-9 for p in trajectory["points"]] == [0.0, 50.0, 300.0]
+    reference = paper_scenario().reference
+    assert [p["positions"] for p in trajectory["points"]] == [[level] for level in reference.levels]
+    assert [p["time_from_start"]["sec"] + p["time_from_start"]["nanosec"] * 1e-9 for p in trajectory["points"]] \
+        == reference.times
     assert trajectory["header"]["stamp"] == {"sec": 0, "nanosec": 0}
 
     predictions = data("/tank/predicted_level")
@@ -89,9 +97,10 @@ def test_topics_types_units_and_sample_clock(ros_env, tmp_path, stop_at_teardown
     assert sum(1 for msg in predictions if not msg["points"]) <= 2, [len(m["points"]) for m in predictions]
     for msg in predictions:
         assert msg["joint_names"] == ["level"]
-        assert msg["points"] == [] or len(msg["points"]) == 11  # h_0..h_N, N = 10
-        assert [p["time_from_start"]["sec"] for p in msg["points"]] == [2 * k for k in range(len(msg["points"]))]
-        assert all(len(p["positions"]) == 1 and -0.01 <= p["positions"][0] <= 2.01 for p in msg["points"])
+        assert msg["points"] == [] or len(msg["points"]) == MPC.N + 1  # h_0..h_N
+        assert [p["time_from_start"]["sec"] + p["time_from_start"]["nanosec"] * 1e-9 for p in msg["points"]] \
+            == [k * T_S for k in range(len(msg["points"]))]
+        assert all(len(p["positions"]) == 1 and -0.01 <= p["positions"][0] <= H_MAX + 0.01 for p in msg["points"])
     assert [d["data"] for d in data("/tank/controller_mode")] == ["nmpc"]
 
     names = set()
@@ -102,7 +111,7 @@ def test_topics_types_units_and_sample_clock(ros_env, tmp_path, stop_at_teardown
     clock = [d["clock"]["sec"] + d["clock"]["nanosec"] * 1e-9 for d in data("/clock")]
     assert all(b >= a for a, b in zip(clock, clock[1:]))
     # one command per sample on the node (sim) clock of the receiver: the k-th command arrives
-    # in the k-th 2 s interval (late by the stack's latency, a few clock steps at RATE)
+    # in the k-th sample interval (late by the stack's latency, a few clock steps at RATE)
     for name, times in (("echo", [r["clock"] for r in echo.messages("/tank/inlet_flow")]),
                         ("controller", [float(values(r)["/tank/controller"]["t_s"]) for r in echo.messages("/diagnostics")
                                         if "t_s" in values(r).get("/tank/controller", {})])):
@@ -111,8 +120,8 @@ def test_topics_types_units_and_sample_clock(ros_env, tmp_path, stop_at_teardown
         # the other nodes to discover it
         times = [t for t in times if t > 0.0][1:]
         assert len(times) >= 8, (name, times)
-        intervals = [math.floor(t / 2.0 + 1e-9) for t in times]
-        late = [t - 2.0 * k for t, k in zip(times, intervals)]
+        intervals = [math.floor(t / T_S + 1e-9) for t in times]
+        late = [t - T_S * k for t, k in zip(times, intervals)]
         print(f"{name}: inlet_flow at sim times {times}; largest delay {max(late):.2f} s")
         assert intervals == list(range(intervals[0], intervals[0] + len(intervals))), (name, times)
         assert max(late) < 1.0, (name, times)
@@ -141,7 +150,7 @@ def test_namespaces_do_not_cross_talk(ros_env, tmp_path, stop_at_teardown):
         stacks += start_stack(ros_env, tmp_path, namespace="/tank2", clock_mode="realtime",
                               plant={"initial_level": 0.8}, before_plant=connected("/tank2"),
                               reference={"scenario.reference_times": [0.0], "scenario.reference_levels": [0.8]})
-        client = RosClient(ros_env)
+        client = Probe(ros_env)
 
         def enough():
             check_alive(stacks)
@@ -154,7 +163,7 @@ def test_namespaces_do_not_cross_talk(ros_env, tmp_path, stop_at_teardown):
                 graph[topic] = ({(i.node_namespace, i.node_name) for i in client.node.get_publishers_info_by_topic(topic)},
                                 {(i.node_namespace, i.node_name) for i in client.node.get_subscriptions_info_by_topic(topic)})
             return all(graph[t][0] and graph[t][1] for t in graph)
-        client.spin_until(graph_complete, 20, "the graph of both tanks")
+        wait_for(graph_complete, 20, "the graph of both tanks")
         nodes = set(client.node.get_node_names_and_namespaces())
     finally:
         if client is not None:
@@ -180,14 +189,14 @@ def test_namespaces_do_not_cross_talk(ros_env, tmp_path, stop_at_teardown):
             if name in refs and "reference_m" in kv:
                 refs[name].add(float(kv["reference_m"]))
     assert refs["/tank2/controller"] == {0.8}
-    assert refs["/tank/controller"] and refs["/tank/controller"] <= {0.4, 1.6}
+    assert refs["/tank/controller"] and refs["/tank/controller"] <= set(paper_scenario().reference.levels)
     # /tank2 runs in real time (one command per 2 s), /tank at RATE times faster
     assert len(echo.messages("/tank/inlet_flow")) > 3 * len(echo.messages("/tank2/inlet_flow"))
 
 
 def test_controller_with_enclave(ros_env, tmp_path, stop_at_teardown):
     """``--ros-args --enclave /tank/controller`` without security enabled: runs and publishes.
-    Lockstep plant with stop_time 20 s: exactly 10 samples, then the plant exits."""
+    Lockstep plant with stop_time 10 samples: exactly 10 samples, then the plant exits."""
     assert "ROS_SECURITY_ENABLE" not in ros_env or ros_env["ROS_SECURITY_ENABLE"] != "true"
     echo = Echo(["/tank/inlet_flow:std_msgs/msg/Float64", "/diagnostics:diagnostic_msgs/msg/DiagnosticArray"],
                 ros_env, tmp_path / "echo.log", use_sim_time=True)
@@ -195,13 +204,13 @@ def test_controller_with_enclave(ros_env, tmp_path, stop_at_teardown):
     wait_for(echo.ready, 30, "the echo")
     stack = []
     try:
-        stack.append(start_node("controller", "tank_mpc.controller_node", ros_env, tmp_path, sim_time=True,
+        stack.append(start_node("controller", ros_env, tmp_path, {"use_sim_time": True},
                                 extra=["--enclave", "/tank/controller"]))
-        stack.append(start_node("estimator", "tank_estimator.estimator_node", ros_env, tmp_path, sim_time=True))
+        stack.append(start_node("estimator", ros_env, tmp_path, {"use_sim_time": True}))
         wait_for(lambda: echo.matched("/tank/inlet_flow") or not stack[0].alive(), 60, "the controller's publisher")
         check_alive(stack)
-        plant = start_node("plant", "tank_plant.plant_node", ros_env, tmp_path,
-                           params={"clock_mode": "lockstep", "stop_time": 20.0, "lockstep.autostart": True})
+        plant = start_node("plant", ros_env, tmp_path,
+                           {"clock_mode": "lockstep", "stop_time": 10 * T_S, "lockstep.autostart": True})
         stack.append(plant)
         assert plant.wait(60) == 0, plant.output()
         wait_for(lambda: len(echo.messages("/tank/inlet_flow")) >= 10, 10, "10 commands")
@@ -209,12 +218,12 @@ def test_controller_with_enclave(ros_env, tmp_path, stop_at_teardown):
     finally:
         echo.stop()
         stop_all(stack)
-    assert "stop_time reached at t = 20.0 s after 10 samples" in plant.output()
+    assert f"stop_time reached at t = {10 * T_S} s after 10 samples" in plant.output()
     flows = echo.messages("/tank/inlet_flow")
     assert len(flows) == 10
-    assert all(0.0 <= r["data"]["data"] <= 0.1 for r in flows)
+    assert all(Q_MIN <= r["data"]["data"] <= Q_MAX for r in flows)
     samples = [values(r)["/tank/controller"] for r in echo.messages("/diagnostics")
                if "t_s" in values(r).get("/tank/controller", {})]
-    assert [float(s["t_s"]) for s in samples] == [2.0 * k for k in range(10)]
+    assert [float(s["t_s"]) for s in samples] == [T_S * k for k in range(10)]
     log = stack[0].output().lower()
     assert "enclave" not in log and "security" not in log, stack[0].output()

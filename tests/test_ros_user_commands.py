@@ -1,8 +1,9 @@
 """The README's `ros2 topic pub` commands, published exactly as ros2topic does it
-(tests/topic_pub.py: a separate process, a new node, the command line's QoS, wait for one
+(tests/support/topic_pub.py: a separate process, a new node, the command line's QoS, wait for one
 matched subscription, publish, stay 0.1 s, exit), take effect on a running stack."""
 from __future__ import annotations
 
+import math
 import re
 import shlex
 import sys
@@ -12,8 +13,12 @@ import pytest
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 
-from ros_harness import REPO, NodeProcess, RosClient, start_node, start_stack, stop_all, wait_for
+from support.limits import T_S, VALVE
+from support.probe import Probe
+from support.processes import REPO, SUPPORT, NodeProcess, start_node, stop_all, wait_for
+from support.stacks import start_stack
 from tank_plant.ros.names import DATA_QOS
+
 pytestmark = pytest.mark.ros
 
 NS = "/tank"
@@ -43,7 +48,7 @@ def with_values(args: list[str], change) -> list[str]:
 class StatusWatch:
     """The controller's and plant's /diagnostics values, in the test process."""
 
-    def __init__(self, client: RosClient) -> None:
+    def __init__(self, client: Probe) -> None:
         self.controller: list[dict] = []
         self.plant: list[dict] = []
         client.node.create_subscription(DiagnosticArray, "/diagnostics", self._on, DATA_QOS)
@@ -61,7 +66,7 @@ class StatusWatch:
 
 
 def publish(args: list[str], env: dict, log: Path) -> None:
-    process = NodeProcess([sys.executable, str(REPO / "tests" / "topic_pub.py"), *args], env, log)
+    process = NodeProcess([sys.executable, str(SUPPORT / "topic_pub.py"), *args], env, log)
     try:
         assert process.wait(30) == 0, process.output()
     finally:
@@ -78,21 +83,21 @@ def test_readme_names_a_publish_command_for_every_commanded_topic():
 def test_readme_reference_commands_take_effect_every_time(ros_env, tmp_path, stop_at_teardown):
     commands = readme_commands()
     stop_at_teardown += start_stack(ros_env, tmp_path, NS, clock_mode="realtime")
-    client = RosClient(ros_env, "readme_probe")
+    client = Probe(ros_env, "readme_probe")
     try:
         watch = StatusWatch(client)
-        client.spin_until(lambda: any("t_s" in s for s in watch.controller), 60, "the stack's first sample")
+        wait_for(lambda: any("t_s" in s for s in watch.controller), 60, "the stack's first sample")
         for i in range(REPEATS):
             level = round(0.5 + 0.05 * i, 2)
             args = with_values(commands[f"{NS}/setpoint"], lambda v: v.update(data=level))
             publish(args, ros_env, tmp_path / f"pub_setpoint_{i}.log")
-            client.spin_until(lambda: str([level]) in watch.references(), 10, f"setpoint #{i} = {level} taking effect")
-        client.spin_until(lambda: float(watch.controller[-1].get("reference_m", "nan")) == level, 10,
-                          f"a sample solved for the last setpoint {level}")
+            wait_for(lambda: str([level]) in watch.references(), 10, f"setpoint #{i} = {level} taking effect")
+        wait_for(lambda: float(watch.controller[-1].get("reference_m", "nan")) == level, 10,
+                 f"a sample solved for the last setpoint {level}")
         points = yaml.safe_load(commands[f"{NS}/reference_trajectory"][-1])["points"]
         publish(commands[f"{NS}/reference_trajectory"], ros_env, tmp_path / "pub_trajectory.log")
         expected = str([float(p["positions"][0]) for p in points])
-        client.spin_until(lambda: expected in watch.references(), 10, "the README's trajectory taking effect")
+        wait_for(lambda: expected in watch.references(), 10, "the README's trajectory taking effect")
     finally:
         client.close()
     # each message once: the controller reports each reference exactly once
@@ -103,20 +108,20 @@ def test_readme_reference_commands_take_effect_every_time(ros_env, tmp_path, sto
 def test_readme_inlet_flow_command_drives_the_plant(ros_env, tmp_path, stop_at_teardown):
     args = readme_commands()[f"{NS}/inlet_flow"]
     flow = yaml.safe_load(args[-1])["data"]
-    plant = start_node("plant", "tank_plant.plant_node", ros_env, tmp_path, NS,
-                       params={"clock_mode": "realtime", "initial_flow": 0.0})
+    plant = start_node("plant", ros_env, tmp_path, {"clock_mode": "realtime", "initial_flow": 0.0}, namespace=NS)
     stop_at_teardown.append(plant)
-    client = RosClient(ros_env, "readme_probe")
+    client = Probe(ros_env, "readme_probe")
     try:
         watch = StatusWatch(client)
-        client.spin_until(lambda: bool(watch.plant), 30, "the plant's first sample")
-        publisher = NodeProcess([sys.executable, str(REPO / "tests" / "topic_pub.py"), *args], ros_env,
+        wait_for(lambda: bool(watch.plant), 30, "the plant's first sample")
+        publisher = NodeProcess([sys.executable, str(SUPPORT / "topic_pub.py"), *args], ros_env,
                                 tmp_path / "pub_inlet_flow.log")
         stop_at_teardown.append(publisher)
-        client.spin_until(lambda: any(float(s["inlet_flow_m3s"]) == flow for s in watch.plant), 15,
-                          f"the plant applying {flow} m^3/s")
+        wait_for(lambda: any(float(s["inlet_flow_m3s"]) == flow for s in watch.plant), 15,
+                 f"the plant applying {flow} m^3/s")
         start = len(watch.plant)
-        client.spin_until(lambda: len(watch.plant) >= start + 4, 15, "4 more plant samples")  # > command_timeout
+        held = math.ceil(VALVE.command_timeout / T_S) + 1  # samples: longer than command_timeout
+        wait_for(lambda: len(watch.plant) >= start + held, 15, f"{held} more plant samples")
         assert all(float(s["inlet_flow_m3s"]) == flow and s["failsafe_active"] == "False" for s in watch.plant[start:])
     finally:
         client.close()

@@ -1,6 +1,6 @@
 """A stand-in for ``ros2 topic pub`` (Jazzy's ros2topic) in tests, with its behaviour:
 
-``python tests/topic_pub.py [--once | -t N] [-r RATE] [-w N] [--qos-durability D]
+``python tests/support/topic_pub.py [--once | -t N] [-r RATE] [-w N] [--qos-durability D]
 [--qos-reliability R] [--qos-depth N] [--qos-history H] TOPIC TYPE VALUES``
 
 A new node, a publisher with the preset ``default`` QoS (reliable, volatile, keep last 10)

@@ -1,7 +1,8 @@
-"""A stand-in for ``ros2 topic echo`` in tests: subscribes to the named topics
-(``/tank/level`` or ``/tank/level:std_msgs/msg/Float64``; the type is found from
-the graph when not given) and prints one JSON line per message. Prints
-``matched TOPIC`` once a publisher of the topic is matched.
+"""A stand-in for ``ros2 topic echo`` in tests: ``python tests/support/echo.py TOPIC...
+[--use-sim-time]`` subscribes to the named topics (``/tank/level`` or
+``/tank/level:std_msgs/msg/Float64``; the type is found from the graph when not given)
+and prints one JSON line per message. Prints ``echo ready`` once it runs and
+``matched TOPIC`` once a publisher of the topic is matched. Its node is ``topic_echo``.
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Several tanks' stacks in one process, each in lockstep on its own clock topic.
 
-``python tests/tanks_in_one_process.py SPEC.json`` with SPEC a list of
+``python tests/support/tanks.py SPEC.json`` with SPEC a list of
 ``{"namespace": "/tankA", "plant": {...}, "controller": {...}, "reference": {...}}``
 parameter overrides. Each tank's four nodes are the ordinary node classes; every node
 of a tank remaps ``/clock`` to ``<namespace>/clock`` (the plant publishes it, the

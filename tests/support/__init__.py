@@ -1,0 +1,13 @@
+"""What the tests share (a package, not a test module: pytest collects nothing here).
+
+* :mod:`support.limits`: the tank's constants and limits, read from the packages' YAML files
+  (tank.yaml, controller.yaml, plant.yaml), and the checks on published inlet flows.
+* :mod:`support.processes`: ROS domains for tests, and child processes started with the run
+  script's own launcher (:class:`tank_bringup_scripts.run.Stack`).
+* :mod:`support.probe`: the test process's own rclpy node (:class:`Probe`).
+* :mod:`support.stacks`: one tank's nodes as separate processes, or composed in one.
+* :mod:`support.fakes`: a plant and an estimator played by the test.
+* Runnable stand-ins, started by path (``python tests/support/echo.py ...``):
+  ``echo.py`` (``ros2 topic echo``), ``topic_pub.py`` (``ros2 topic pub``), ``burst.py`` (a burst
+  of messages), ``tanks.py`` (several tanks composed in one process).
+"""
