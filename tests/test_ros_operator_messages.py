@@ -10,8 +10,8 @@ import pytest
 import yaml
 from std_msgs.msg import Float64
 
-from ros_harness import NodeProcess, RosClient, start_node, wait_for
-from tank_plant.ros.names import DATA_QOS
+from support.probe import Probe
+from support.processes import NodeProcess, start_node, wait_for
 
 pytestmark = pytest.mark.ros
 
@@ -19,18 +19,17 @@ FAST = {"sample_time": 0.2}  # s: a fast real-time loop, so the test takes secon
 
 
 def test_plant_logs_waiting_failsafe_engaged_and_released(ros_env, tmp_path, stop_at_teardown):
-    plant = start_node("plant", "tank_plant.plant_node", ros_env, tmp_path,
-                       params={"clock_mode": "realtime", "command_timeout": 0.5, **FAST})
+    plant = start_node("plant", ros_env, tmp_path, params={"clock_mode": "realtime", "command_timeout": 0.5, **FAST})
     stop_at_teardown.append(plant)
     wait_for(lambda: "fail-safe engaged" in plant.output(), 30, "the plant's fail-safe log")
-    client = RosClient(ros_env, "commander")
+    probe = Probe(ros_env, "commander")
     try:
-        publisher = client.node.create_publisher(Float64, "/tank/inlet_flow", DATA_QOS)
-        client.spin_until(lambda: publisher.get_subscription_count() > 0, 30, "the plant's subscription")
+        publisher = probe.publisher("/tank/inlet_flow", Float64)
+        wait_for(lambda: publisher.get_subscription_count() > 0, 30, "the plant's subscription")
         publisher.publish(Float64(data=0.05))
         wait_for(lambda: "fail-safe released" in plant.output(), 10, "the plant's release log")
     finally:
-        client.close()
+        probe.close()
     plant.stop()
     log = plant.output()
     waiting = re.findall(r"\[WARN\].*waiting for the first command on /tank/inlet_flow", log)

@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from ros_harness import NodeProcess
+from support.processes import NodeProcess
 from tank_bringup_scripts.bag_io import read_closed_loop
 from tank_bringup_scripts.closed_loop import run_closed_loop
 from tank_bringup_scripts.compare import scenario_configuration
