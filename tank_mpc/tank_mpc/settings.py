@@ -43,6 +43,10 @@ SETTING_NAMES = {
     "lmpc_max_iter": ("lmpc.max_iterations", int),
     "lmpc_tol": ("lmpc.tolerance", float),
 }
+#: Settings that parameter files and nodes may leave out (the default applies).
+OPTIONAL_SETTING_NAMES = {
+    "nmpc_time_budget": ("nmpc.time_budget", float),
+}
 
 #: Tolerance with which a returned input may touch its bounds before it is clipped [m^3/s].
 BOUND_TOLERANCE = 1e-9
@@ -53,7 +57,13 @@ class MPCSettings:
     """Horizon ``N``, weights ``Q_x`` [1/m^2], ``Q_u`` [1/(m^3/s)^2], rate bounds
     ``dq_min``, ``dq_max`` [m^3/s per sample], level bounds ``h_min``, ``h_max``
     [m], soft-constraint weights ``rho_1`` [1/m], ``rho_2`` [1/m^2], and solver
-    limits. Input bounds q_min, q_max come from :class:`TankParameters`."""
+    limits. Input bounds q_min, q_max come from :class:`TankParameters`.
+
+    ``nmpc_time_budget`` [s] (``nmpc.time_budget``, optional): the longest an NMPC
+    solve may take; a solve that cannot finish in it is cut off and the fallback
+    applies (see :class:`tank_mpc.nmpc.NMPC`). None (the default) means T_s/2
+    (:meth:`time_budget`).
+    """
 
     N: int
     Q_x: float
@@ -68,6 +78,7 @@ class MPCSettings:
     nmpc_tol: float
     lmpc_max_iter: int
     lmpc_tol: float
+    nmpc_time_budget: float | None = None
 
     def __post_init__(self) -> None:
         for attr, (name, kind) in SETTING_NAMES.items():
@@ -96,21 +107,38 @@ class MPCSettings:
         for attr in ("nmpc_tol", "lmpc_tol"):
             if not 0.0 < getattr(self, attr) < 1.0:
                 raise ValueError(f"{SETTING_NAMES[attr][0]} must lie in (0, 1), got {getattr(self, attr)}")
+        budget = self.nmpc_time_budget
+        if budget is not None and (isinstance(budget, bool) or not isinstance(budget, (int, float))
+                                   or not math.isfinite(budget) or budget <= 0.0):
+            raise ValueError(f"nmpc.time_budget must be a finite number > 0 [s], got {budget!r}")
 
     def check_against(self, params: TankParameters) -> None:
-        """Rules that involve the tank: the level bounds lie inside the tank."""
+        """Rules that involve the tank: the level bounds lie inside the tank, the
+        NMPC's time budget within one sample."""
         if self.h_max > params.h_max:
             raise ValueError(f"mpc.level_max ({self.h_max}) must be <= tank.height ({params.h_max})")
+        if self.nmpc_time_budget is not None and self.nmpc_time_budget > params.T_s:
+            raise ValueError(f"nmpc.time_budget ({self.nmpc_time_budget} s) must be <= sample_time ({params.T_s} s)")
+
+    def time_budget(self, params: TankParameters) -> float:
+        """The NMPC's time budget [s]: ``nmpc_time_budget``, by default T_s/2."""
+        return params.T_s / 2.0 if self.nmpc_time_budget is None else float(self.nmpc_time_budget)
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any], source: str = "parameters") -> "MPCSettings":
-        return cls(**{attr: require(values, name, kind, source) for attr, (name, kind) in SETTING_NAMES.items()})
+        fields = {attr: require(values, name, kind, source) for attr, (name, kind) in SETTING_NAMES.items()}
+        fields.update({attr: require(values, name, kind, source)
+                       for attr, (name, kind) in OPTIONAL_SETTING_NAMES.items() if name in values})
+        return cls(**fields)
 
     def to_mapping(self) -> dict[str, Any]:
-        return {name: getattr(self, attr) for attr, (name, _) in SETTING_NAMES.items()}
+        values = {name: getattr(self, attr) for attr, (name, _) in SETTING_NAMES.items()}
+        values.update({name: getattr(self, attr) for attr, (name, _) in OPTIONAL_SETTING_NAMES.items()
+                       if getattr(self, attr) is not None})
+        return values
 
     def replace(self, **changes: Any) -> "MPCSettings":
-        values = {attr: getattr(self, attr) for attr in SETTING_NAMES}
+        values = {attr: getattr(self, attr) for attr in (*SETTING_NAMES, *OPTIONAL_SETTING_NAMES)}
         values.update(changes)
         return MPCSettings(**values)
 
@@ -169,7 +197,7 @@ def check_inputs(x0: float, u_prev: float, d: float, reference: Any, params: Tan
         r = np.full(N, float(r[0]))
     if r.shape != (N,):
         raise ValueError(f"reference preview must be a scalar or have N = {N} values, got shape {r.shape}")
-    if not np.all(np.isfinite(r)):
+    if not np.isfinite(r).all():
         raise ValueError("reference preview must be finite")
     x0 = min(max(float(x0), 0.0), params.h_max)
     u_prev = min(max(float(u_prev), params.q_min), params.q_max)
