@@ -1,7 +1,7 @@
 """The same NMPC problem set up in do-mpc with its default IPOPT, for comparison.
 
-Model: ``do_mpc.model.Model('discrete')`` with the Euler design model of
-:func:`tank_plant.model.euler_step` (the same level floor), states ``h`` and
+Model: ``do_mpc.model.Model('discrete')`` with the NMPC's design model,
+:func:`tank_mpc.nmpc.design_step` (Euler with the same smooth level floor), states ``h`` and
 ``u_last`` (the previous input, so the rate bounds can be written; do-mpc's
 constraints cannot see ``u_prev``), input ``q``, time-varying parameters ``r``
 (the reference preview) and ``d`` (the disturbance estimate, held over the
@@ -9,7 +9,7 @@ horizon). Same cost: lterm ``Q_x*(h - r)^2`` and ``set_rterm(q=Q_u)`` (do-mpc's
 rate term, ``u_{-1}`` taken from ``mpc.u0``, set to u_prev before each step), no
 terminal cost. Same bounds: ``q`` in [q_min, q_max] as input bounds, the rates as
 hard ``set_nl_cons``. Level bounds: **soft** ``set_nl_cons`` on the predicted
-level x_{k+1} = euler_step(x_k, u_k, d) for k = 0..N-1 (i.e. x_1..x_N, as ours),
+level x_{k+1} = design_step(x_k, u_k, d) for k = 0..N-1 (i.e. x_1..x_N, as ours),
 ``soft_constraint=True`` with ``penalty_term_cons = rho_1``: do-mpc's slack is
 penalised linearly only, so the quadratic weight rho_2 of ours has no
 counterpart; both are exact penalties, so wherever no slack is needed the two
@@ -30,7 +30,8 @@ import numpy as np
 
 from bench.problems import Problem
 from tank_mpc.settings import MPCSettings
-from tank_plant.model import TankParameters, euler_step
+from tank_mpc.nmpc import design_step
+from tank_plant.model import TankParameters
 
 with warnings.catch_warnings():
     # do-mpc announces at import that its optional features (ONNX, OPC UA, torch) are absent.
@@ -75,7 +76,7 @@ class DoMpcNMPC:
         q = model.set_variable("_u", "q")
         model.set_variable("_tvp", "r")
         d = model.set_variable("_tvp", "d")
-        model.set_expression("h_next", euler_step(h, q, d, params))
+        model.set_expression("h_next", design_step(h, q, d, params))
         model.set_rhs("h", model.aux["h_next"])
         model.set_rhs("u_last", q)
         model.setup()

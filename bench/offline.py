@@ -1,6 +1,7 @@
 """The offline measurements: controllers, solution quality, do-mpc, estimators, scaling.
 
-Problem sets (N from the controller settings):
+Problem sets (N from the controller settings; the NMPC's compiled solver is built
+and cached before anything is timed):
 
 * ``closed_loop``: the paper's closed loop of the controller, replayed ``runs``
   times in order, each pass on a newly built controller (warm-started sequence;
@@ -10,6 +11,7 @@ Problem sets (N from the controller settings):
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from functools import partial
 from typing import Any, Callable
@@ -21,10 +23,11 @@ from bench.estimators import estimator_figures
 from bench.problems import Problem, closed_loop_problems, random_problems
 from bench.reference import deviation, lmpc_reference, nmpc_reference, reference_record
 from bench.scaling import scaling_figures
-from bench.timing import SolveRecord, repeat_sequence, solve_sequence, summary
+from bench.timing import SolveRecord, repeat_sequence, solve_sequence, stdout_lines, summary
 from tank_bringup_scripts.closed_loop import MODES, ClosedLoopResult, make_controller
 from tank_bringup_scripts.scenario import Scenario
 from tank_estimator.filters import EstimatorTuning
+from tank_mpc.nmpc import NMPC
 from tank_mpc.settings import MPCSettings
 from tank_plant.model import TankParameters
 
@@ -50,6 +53,7 @@ class Context:
     scaling_duration: float
     results: dict[str, Any]
     nmpc_solver: str = "sqp"
+    modes: tuple[str, ...] = MODES
     problems: dict[str, dict[str, list[Problem]]] = field(default_factory=dict)
     records: dict[str, dict[str, SolveRecord]] = field(default_factory=dict)
     closed_loop: dict[str, ClosedLoopResult] = field(default_factory=dict)
@@ -71,19 +75,35 @@ def _record_figures(ctx: Context, mode: str, problem_set: str, record: SolveReco
     ctx.figure(f"{mode}.{problem_set}.solver", record.solver, method=SOLVER, problems=problems)
 
 
+def compiled_nmpc(params: TankParameters, settings: MPCSettings, solver: str) -> dict[str, Any]:
+    """Build the NMPC once and wait until its compiled solver is in the cache, so that
+    the controllers built for the measurements load it at once; what serves it."""
+    start = time.perf_counter()
+    nmpc = NMPC(params, settings, solver=solver)
+    compiled = nmpc.wait_compiled()
+    return {"solver": nmpc.solver_name, "compiled": compiled, "note": nmpc.solver_note,
+            "max_iterations": nmpc.max_iterations, "build_and_compile_s": time.perf_counter() - start}
+
+
 def measure_controllers(ctx: Context) -> None:
-    """Solve time of both controllers on every problem set."""
+    """Solve time of the controllers on every problem set; the NMPC's stdout is counted."""
     random_set = random_problems(ctx.n_random, ctx.settings.N, ctx.seed)
-    for mode in MODES:
+    if "nmpc" in ctx.modes:
+        ctx.results["nmpc_build"] = compiled_nmpc(ctx.params, ctx.settings, ctx.nmpc_solver)
+    for mode in ctx.modes:
         problems, result = closed_loop_problems(mode, ctx.scenario, ctx.params, ctx.settings, ctx.tuning,
                                                 ctx.nmpc_solver)
         ctx.closed_loop[mode] = result
         ctx.problems[mode] = {"closed_loop": problems, "random_cold": random_set, "random_warm": random_set}
         build = partial(make_controller, mode, ctx.params, ctx.settings, ctx.nmpc_solver)
-        controller = build()
-        records = {"closed_loop": repeat_sequence(build, problems, ctx.runs),
-                   "random_cold": solve_sequence(controller, random_set, cold=True),
-                   "random_warm": solve_sequence(controller, random_set, cold=False)}
+        with stdout_lines() as printed:
+            controller = build()
+            records = {"closed_loop": repeat_sequence(build, problems, ctx.runs),
+                       "random_cold": solve_sequence(controller, random_set, cold=True),
+                       "random_warm": solve_sequence(controller, random_set, cold=False)}
+        ctx.results.setdefault("solve_stdout", {})[mode] = {
+            "lines": len(printed), "qpoases_lines": sum("qpOASES" in line for line in printed),
+            "first_lines": printed[:5]}
         ctx.records[mode] = records
         for problem_set, record in records.items():
             _record_figures(ctx, mode, problem_set, record)
@@ -92,8 +112,8 @@ def measure_controllers(ctx: Context) -> None:
 
 
 def measure_accuracy(ctx: Context) -> None:
-    """First moves of both controllers against their tightly converged references."""
-    for mode in MODES:
+    """First moves of the controllers against their tightly converged references."""
+    for mode in ctx.modes:
         reference = REFERENCES[mode](ctx.params, ctx.settings)
         by_problems: dict[int, SolveRecord] = {}
         for problem_set, problems in ctx.problems[mode].items():
@@ -120,6 +140,8 @@ def _dompc_record(dompc: DoMpcNMPC, problems: list[Problem], passes: int, cold: 
 def measure_dompc(ctx: Context) -> None:
     """do-mpc on the NMPC's closed-loop (warm, its own warm start) and random-cold
     problems; median time ratios to ours and the largest first-move difference."""
+    if "nmpc" not in ctx.modes:
+        return
     dompc = DoMpcNMPC(ctx.params, ctx.settings)
     sets = {"closed_loop": (ctx.runs, False), "random_cold": (1, True)}
     for problem_set, (passes, cold) in sets.items():
@@ -144,12 +166,15 @@ def measure_dompc(ctx: Context) -> None:
 
 
 def measure_estimators(ctx: Context) -> None:
+    if set(ctx.modes) != set(MODES):
+        return  # the filters are fed both controllers' closed loops
     ctx.results["figures"].update(estimator_figures(ctx.closed_loop, ctx.params, ctx.tuning, ctx.runs))
 
 
 def measure_scaling(ctx: Context) -> None:
     scenario = ctx.scenario.with_overrides(duration=min(ctx.scaling_duration, ctx.scenario.duration))
-    ctx.results["scaling"] = scaling_figures(ctx.horizons, scenario, ctx.params, ctx.settings, ctx.tuning)
+    ctx.results["scaling"] = scaling_figures(ctx.horizons, scenario, ctx.params, ctx.settings, ctx.tuning,
+                                             ctx.modes)
 
 
 #: The offline steps in order (each a function of the context).

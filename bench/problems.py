@@ -5,9 +5,9 @@ Two sources:
 * :func:`closed_loop_problems`: the sequence a controller meets on the paper's
   scenario (its own closed loop, so replaying it in order on a reset controller
   reproduces the closed loop's warm-start sequence exactly);
-* :func:`random_problems`: independent states from the property-test
-  distribution x0 in [0, 2] m, u_prev in [0, 0.1] m^3/s, d in [-0.05, 0.05] m^3/s,
-  r_k in [0, 2] m.
+* :func:`random_problems`: independent cold states x0 in [0.02, 2] m, u_prev in
+  [0, 0.1] m^3/s, d in [-0.04, 0.04] m^3/s, r_k in [0.02, 1.98] m (the NMPC's targets
+  are stated for this distribution).
 """
 from __future__ import annotations
 
@@ -21,11 +21,11 @@ from tank_estimator.filters import EstimatorTuning
 from tank_mpc.settings import MPCSettings
 from tank_plant.model import TankParameters
 
-#: Property-test distribution: (low, high) of each datum.
-X0_RANGE = (0.0, 2.0)
+#: Random cold states: (low, high) of each datum.
+X0_RANGE = (0.02, 2.0)
 U_PREV_RANGE = (0.0, 0.1)
-D_RANGE = (-0.05, 0.05)
-REFERENCE_RANGE = (0.0, 2.0)
+D_RANGE = (-0.04, 0.04)
+REFERENCE_RANGE = (0.02, 1.98)
 
 
 @dataclass(frozen=True)
@@ -59,7 +59,7 @@ def closed_loop_problems(mode: str, scenario: Scenario, params: TankParameters, 
 
 
 def random_problems(n: int, N: int, seed: int) -> list[Problem]:
-    """``n`` independent problems from the property-test distribution."""
+    """``n`` independent problems from the random cold-state distribution."""
     rng = np.random.default_rng(seed)
     return [Problem(float(rng.uniform(*X0_RANGE)), float(rng.uniform(*U_PREV_RANGE)),
                     float(rng.uniform(*D_RANGE)), rng.uniform(*REFERENCE_RANGE, size=N))

@@ -1,6 +1,6 @@
 """Solution quality: first moves against tightly converged reference solutions.
 
-* NMPC: IPOPT at tol 1e-12 (``NMPC(..., solver='ipopt')``), cold-started on every
+* NMPC: IPOPT at tol 1e-12 (``NMPC(..., solver='ipopt', time_limited=False)``), cold-started on every
   problem, is the reference; the NMPC's first move must match it within
   :data:`U0_TOLERANCE` on every benchmark problem, a fallback being a failure.
 * LMPC: the same QP restated from SPEC section 3 with the linear model in CasADi
@@ -29,7 +29,7 @@ U0_TOLERANCE = 1e-6
 
 def nmpc_reference(params: TankParameters, settings: MPCSettings) -> NMPC:
     """The tightly converged IPOPT reference of the NMPC."""
-    return NMPC(params, settings.replace(nmpc_tol=1e-12, nmpc_max_iter=3000), solver="ipopt")
+    return NMPC(params, settings.replace(nmpc_tol=1e-12, nmpc_max_iter=3000), solver="ipopt", time_limited=False)
 
 
 class LinearQPReference(RecedingHorizonController):
@@ -94,14 +94,15 @@ def reference_record(reference: Any, problems: Sequence[Problem]) -> SolveRecord
 
 def deviation(record: SolveRecord, reference: SolveRecord, tolerance: float = U0_TOLERANCE) -> dict[str, Any]:
     """Max |u0 - u0_ref| and the count of problems off by more than ``tolerance``
-    or not solved (fallbacks); ``record`` may hold several passes over the
-    reference's problems (its length a multiple of theirs)."""
+    or not solved (fallbacks), wherever the reference solved; ``record`` may hold
+    several passes over the reference's problems (its length a multiple of theirs)."""
     passes = len(record.u0) // len(reference.u0)
     ref_u0 = np.tile(reference.u0, passes)
-    dev = np.abs(np.asarray(record.u0) - ref_u0)
-    failed = ~np.asarray(record.success)
+    solved = np.tile(reference.success, passes)
+    dev = np.abs(np.asarray(record.u0) - ref_u0)[solved]
+    failed = ~np.asarray(record.success)[solved]
     return {
-        "n": int(dev.size), "max_abs_u0_deviation": float(dev.max()), "tolerance": tolerance,
-        "violations": int(np.count_nonzero((dev > tolerance) | failed)), "failures": int(failed.sum()),
-        "reference_failures": reference.failures,
+        "n": int(dev.size), "max_abs_u0_deviation": float(dev.max()) if dev.size else float("nan"),
+        "tolerance": tolerance, "violations": int(np.count_nonzero((dev > tolerance) | failed)),
+        "failures": int(failed.sum()), "reference_failures": reference.failures,
     }

@@ -12,54 +12,72 @@ from typing import Any, Callable
 
 #: Problem set that the targets are stated for (the operating case); the others are reported too.
 PRIMARY_SET = "closed_loop"
+#: The offline step (bench.run --steps) that measures each section of the results.
+STEP_OF = {"figures": "controllers", "solve_stdout": "controllers", "accuracy": "accuracy", "ratios": "dompc"}
 MS = 1e3
 
 
 @dataclass(frozen=True)
 class Target:
-    """``value(results)`` compared with ``threshold`` by ``op`` ("<=" or ">=" or "==")."""
+    """``value(results)`` compared with ``threshold`` by ``op`` ("<=" or ">=" or "==");
+    ``primary`` None: primary if the key names the closed loop (:data:`PRIMARY_SET`)."""
 
     name: str
     description: str
-    section: str  # "figures", "accuracy" or "ratios"
+    section: str  # "figures", "accuracy", "ratios" or "solve_stdout"
     key: str
     field: str
     op: str
     threshold: float
     unit: str = "s"
+    primary: bool | None = None
 
     def value(self, results: dict[str, Any]) -> float | None:
-        entry = results[self.section].get(self.key)
+        entry = results.get(self.section, {}).get(self.key)
         return None if entry is None else entry[self.field]
 
     def evaluate(self, results: dict[str, Any]) -> dict[str, Any]:
         value = self.value(results)
         ops: dict[str, Callable[[float, float], bool]] = {"<=": operator.le, ">=": operator.ge, "==": operator.eq}
         passed = value is not None and ops[self.op](value, self.threshold)
+        primary = self.primary if self.primary is not None else (
+            self.key.split(".")[1] == PRIMARY_SET if "." in self.key else True)
         return {"name": self.name, "description": self.description, "value": value, "op": self.op,
-                "target": self.threshold, "unit": self.unit, "pass": bool(passed),
-                "primary": self.key.split(".")[1] == PRIMARY_SET if "." in self.key else True,
+                "target": self.threshold, "unit": self.unit, "pass": bool(passed), "primary": primary,
                 "source": f"{self.section}.{self.key}.{self.field}"}
 
 
 def targets() -> list[Target]:
-    """The brief's targets, on every problem set that has the figure."""
-    out = []
+    """The targets of the NMPC (issue 11: fast and right from any state, closed loop in the
+    class of the fastest NMPC codes) and of the LMPC, on every problem set that has them."""
+    cold = "random cold states (x0 in [0.02, 2] m, u_prev in [0, 0.1], d in [-0.04, 0.04], r in [0.02, 1.98])"
+    out = [
+        Target("nmpc_median[closed_loop]", "NMPC median solve <= 0.15 ms, paper closed loop, N = 10", "figures",
+               "nmpc.closed_loop.wall", "median", "<=", 0.15e-3),
+        Target("nmpc_median[random_cold]", f"NMPC median solve <= 0.5 ms, {cold}", "figures",
+               "nmpc.random_cold.wall", "median", "<=", 0.5e-3, primary=True),
+        Target("nmpc_p99[random_cold]", "NMPC p99 solve <= 1.5 ms, random cold states", "figures",
+               "nmpc.random_cold.wall", "p99", "<=", 1.5e-3, primary=True),
+        Target("nmpc_max[random_cold]", "NMPC longest solve <= 5 ms, random cold states", "figures",
+               "nmpc.random_cold.wall", "max", "<=", 5e-3, primary=True),
+        Target("nmpc_stdout", "lines the NMPC prints on stdout while built and solving (qpOASES printed here)",
+               "solve_stdout", "nmpc", "lines", "==", 0, unit="count", primary=True),
+        Target("nmpc_vs_dompc[closed_loop]", "NMPC >= 25x faster than do-mpc in the same run (median wall ratio)",
+               "ratios", "dompc_over_nmpc.closed_loop", "wall_median_ratio", ">=", 25.0, unit="x"),
+        Target("nmpc_vs_dompc[random_cold]", "NMPC >= 25x faster than do-mpc, random cold states",
+               "ratios", "dompc_over_nmpc.random_cold", "wall_median_ratio", ">=", 25.0, unit="x"),
+    ]
     for problem_set in ("closed_loop", "random_cold", "random_warm"):
         out += [
-            Target(f"nmpc_median[{problem_set}]", "NMPC median solve <= 0.5 ms (N=10)", "figures",
-                   f"nmpc.{problem_set}.wall", "median", "<=", 0.5e-3),
-            Target(f"nmpc_p99[{problem_set}]", "NMPC p99 solve <= 2 ms (N=10)", "figures",
-                   f"nmpc.{problem_set}.wall", "p99", "<=", 2e-3),
-            Target(f"nmpc_converged[{problem_set}]", "NMPC u0 within 1e-6 of IPOPT on every problem (0 violations)",
-                   "accuracy", f"nmpc.{problem_set}", "violations", "==", 0, unit="count"),
+            Target(f"nmpc_converged[{problem_set}]",
+                   "NMPC u0 within 1e-6 of IPOPT (tol 1e-12) wherever IPOPT solves (0 violations)",
+                   "accuracy", f"nmpc.{problem_set}", "violations", "==", 0, unit="count",
+                   primary=problem_set != "random_warm"),
             Target(f"lmpc_median[{problem_set}]", "LMPC median solve <= 0.1 ms", "figures",
                    f"lmpc.{problem_set}.wall", "median", "<=", 0.1e-3),
         ]
-        if problem_set != "random_warm":
-            out.append(Target(f"nmpc_vs_dompc[{problem_set}]", "NMPC >= 10x faster than do-mpc (median wall ratio)",
-                              "ratios", f"dompc_over_nmpc.{problem_set}", "wall_median_ratio", ">=", 10.0,
-                              unit="x"))
+    out.append(Target("nmpc_median[random_warm]", "NMPC median solve <= 0.5 ms, random states solved in a row",
+                      "figures", "nmpc.random_warm.wall", "median", "<=", 0.5e-3))
     return out
 
 
@@ -69,10 +87,14 @@ def attach_targets(results: dict[str, Any]) -> None:
     from bench import ros_bench
 
     results["targets"] += ros_bench.targets(results.get("ros", {}))
+    config = results["config"]
+    modes, steps = config.get("modes", ("nmpc", "lmpc")), config.get("steps", list(STEP_OF.values()))
     for target in targets():
+        if target.name.split("_")[0] not in modes or STEP_OF[target.section] not in steps:
+            continue  # not measured in this run
         outcome = target.evaluate(results)
         results["targets"].append(outcome)
-        entry = results[target.section].get(target.key)
+        entry = results.get(target.section, {}).get(target.key)
         if entry is not None:
             entry.setdefault("targets", {})[target.field if target.section == "figures" else target.name] = {
                 "op": target.op, "target": target.threshold, "pass": outcome["pass"]}
@@ -213,7 +235,9 @@ def markdown(results: dict[str, Any]) -> str:
         f"NMPC solver of the main figures: `{results['config']['nmpc_solver']}`, N = {results['config']['N']}.", "",
         "Times in ms. `.wall`: perf_counter around `controller.solve()` (do-mpc: `make_step()`); "
         "`.solver`: `MPCSolution.solve_time`, the solver call alone (do-mpc: IPOPT `t_wall_total`). "
-        "Targets apply to the paper closed loop; the random sets are reported against them too (secondary).", "",
+        "Targets: the NMPC's closed-loop median, its random-cold-state median, p99 and max, its agreement with "
+        "IPOPT, its silence on stdout and its speed-up over do-mpc are primary (issue 11); the LMPC's are stated "
+        "for the closed loop, the other sets are reported against them (secondary).", "",
         "## Targets", ""] + _table(["target", "what", "value", "target", "result"], _target_rows(results)) + [
         "", "## Solve and update times", ""] + _table(
         ["figure", "n", "median", "p99", "max", "failures", "targets"], _figure_rows(results)) + [

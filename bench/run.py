@@ -2,6 +2,10 @@
 
     python -m bench.run [--runs 6] [--random 1000] [--seed 1] [--horizons 10,20,50,100]
                         [--scaling-duration 200] [--nmpc-solver sqp] [--out bench] [--skip-ros]
+                        [--modes nmpc,lmpc] [--steps controllers,accuracy,dompc,estimators,scaling]
+
+``--modes nmpc --steps controllers,accuracy,dompc,scaling --skip-ros`` measures the
+NMPC alone (the estimator step needs both modes and is skipped otherwise).
 
 Writes ``results.json`` (every figure in seconds with median, p99, max, its
 target and pass flag, machine information) and ``results.md`` (printed too).
@@ -29,6 +33,7 @@ from typing import Any
 
 from bench.offline import STEPS, Context
 from bench.report import attach_targets, machine_info, markdown, write_json
+from tank_bringup_scripts.closed_loop import MODES
 from tank_bringup_scripts.scenario import paper_scenario
 from tank_estimator.filters import load_estimator_tuning
 from tank_mpc.nmpc import SOLVERS
@@ -36,6 +41,8 @@ from tank_mpc.settings import load_mpc_settings
 from tank_plant.model import load_tank_parameters
 
 ROS_MODULE = "bench.ros_bench"
+#: The names of the offline steps (``measure_<name>`` in :data:`bench.offline.STEPS`).
+STEP_NAMES = tuple(step.__name__.removeprefix("measure_") for step in STEPS)
 DEFAULT_OUT = os.path.dirname(os.path.abspath(__file__))
 
 
@@ -51,13 +58,23 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--nmpc-solver", default="sqp", choices=[s for s in SOLVERS if s != "ipopt"],
                         help="NMPC solver of the main figures (default sqp; the scaling study runs every one)")
     parser.add_argument("--skip-ros", action="store_true", help="do not run the ROS part (bench/ros_bench.py)")
-    return parser.parse_args(argv)
+    parser.add_argument("--modes", default=",".join(MODES), help="controllers to measure (default nmpc,lmpc)")
+    parser.add_argument("--steps", default=",".join(STEP_NAMES),
+                        help=f"offline steps to run, in their order (default {','.join(STEP_NAMES)})")
+    args = parser.parse_args(argv)
+    modes, steps = args.modes.split(","), args.steps.split(",")
+    if not modes or any(m not in MODES for m in modes):
+        parser.error(f"--modes takes a subset of {','.join(MODES)}, got {args.modes!r}")
+    if not steps or any(step not in STEP_NAMES for step in steps):
+        parser.error(f"--steps takes a subset of {','.join(STEP_NAMES)}, got {args.steps!r}")
+    args.modes, args.steps = tuple(modes), tuple(steps)
+    return args
 
 
 def new_results(args: argparse.Namespace) -> dict[str, Any]:
     return {"schema": 1, "machine": machine_info(),
             "config": {"runs": args.runs, "random_states": args.random, "seed": args.seed,
-                       "nmpc_solver": args.nmpc_solver,
+                       "nmpc_solver": args.nmpc_solver, "modes": list(args.modes), "steps": list(args.steps),
                        "horizons": [int(n) for n in args.horizons.split(",")],
                        "scaling_duration_s": args.scaling_duration},
             "figures": {}, "accuracy": {}, "ratios": {}, "scaling": {}, "targets": []}
@@ -90,10 +107,12 @@ def run_offline(args: argparse.Namespace, results: dict[str, Any]) -> None:
     ctx = Context(params=load_tank_parameters(), settings=load_mpc_settings(), tuning=load_estimator_tuning(),
                   scenario=paper_scenario(), runs=args.runs, n_random=args.random, seed=args.seed,
                   horizons=results["config"]["horizons"], scaling_duration=args.scaling_duration,
-                  results=results, nmpc_solver=args.nmpc_solver)
+                  results=results, nmpc_solver=args.nmpc_solver, modes=args.modes)
     results["config"].update(N=ctx.settings.N, settings=ctx.settings.to_mapping())
     results["step_seconds"] = {}
     for step in STEPS:
+        if step.__name__.removeprefix("measure_") not in args.steps:
+            continue
         start = time.perf_counter()
         step(ctx)
         results["step_seconds"][step.__name__] = time.perf_counter() - start

@@ -2,8 +2,10 @@
 
 Times are the ``solve_time`` field of each sample's
 :class:`~tank_mpc.settings.MPCSolution` (the solver call alone) over the
-closed-loop run, a warm-started sequence (the scenario may be cut short: the
-dense NMPC takes ~0.1 s a solve at N = 100). The growth exponent is the
+closed-loop run, a warm-started sequence (the scenario may be cut short). The
+NMPC is built and its compiled solver cached before each run; ``sqp`` beyond
+:data:`tank_mpc.nmpc.SQP_MAX_HORIZON` is served by fatrop (``served_by``). The
+growth exponent is the
 least-squares slope of log(median time) against log(N).
 """
 from __future__ import annotations
@@ -18,7 +20,7 @@ from bench.timing import summary
 from tank_bringup_scripts.closed_loop import run_closed_loop
 from tank_bringup_scripts.scenario import Scenario
 from tank_estimator.filters import EstimatorTuning
-from tank_mpc.nmpc import SOLVERS
+from tank_mpc.nmpc import NMPC, SOLVERS
 from tank_mpc.settings import MPCSettings
 from tank_plant.model import TankParameters
 
@@ -38,11 +40,12 @@ def local_exponents(horizons: Sequence[int], times: Sequence[float]) -> list[flo
             for n0, n1, t0, t1 in zip(horizons, horizons[1:], times, times[1:])]
 
 
-def variants() -> list[tuple[str, str, str]]:
+def variants(modes: Sequence[str] = ("nmpc", "lmpc")) -> list[tuple[str, str, str]]:
     """(name, closed-loop mode, NMPC solver) of every controller to scale: the LMPC and
     each NMPC solver of :data:`tank_mpc.nmpc.SOLVERS` that is not a reference."""
-    return [(f"nmpc.{solver}", "nmpc", solver) for solver in SOLVERS if solver not in REFERENCE_SOLVERS] + \
+    out = [(f"nmpc.{solver}", "nmpc", solver) for solver in SOLVERS if solver not in REFERENCE_SOLVERS] + \
         [("lmpc", "lmpc", "sqp")]
+    return [variant for variant in out if variant[1] in modes]
 
 
 def scale(mode: str, solver: str, horizons: Sequence[int], scenario: Scenario, params: TankParameters,
@@ -50,8 +53,12 @@ def scale(mode: str, solver: str, horizons: Sequence[int], scenario: Scenario, p
     """Per-N time summaries of one controller and its growth exponents."""
     per_n = {}
     for N in horizons:
+        served = {}
+        if mode == "nmpc":  # build (and compile) before the run is timed; note what serves N
+            nmpc = NMPC(params, settings.replace(N=N), solver=solver)
+            served = {"served_by": nmpc.solver_name, "compiled": nmpc.wait_compiled()}
         result = run_closed_loop(mode, scenario, params, settings.replace(N=N), tuning, nmpc_solver=solver)
-        per_n[str(N)] = summary(result.solve_time, failures=int(np.count_nonzero(~result.success)))
+        per_n[str(N)] = summary(result.solve_time, failures=int(np.count_nonzero(~result.success)), **served)
     medians = [per_n[str(N)]["median"] for N in horizons]
     return {"horizons": list(horizons), "per_N": per_n, "growth_exponent": growth_exponent(horizons, medians),
             "local_exponents": local_exponents(horizons, medians),
@@ -60,7 +67,7 @@ def scale(mode: str, solver: str, horizons: Sequence[int], scenario: Scenario, p
 
 
 def scaling_figures(horizons: Sequence[int], scenario: Scenario, params: TankParameters, settings: MPCSettings,
-                    tuning: EstimatorTuning) -> dict[str, dict[str, Any]]:
-    """:func:`scale` for every :func:`variants` entry."""
+                    tuning: EstimatorTuning, modes: Sequence[str] = ("nmpc", "lmpc")) -> dict[str, dict[str, Any]]:
+    """:func:`scale` for every :func:`variants` entry of ``modes``."""
     return {name: scale(mode, solver, horizons, scenario, params, settings, tuning)
-            for name, mode, solver in variants()}
+            for name, mode, solver in variants(modes)}

@@ -8,8 +8,12 @@ and result packing included); the ``solve_time`` field of the returned
 """
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
+import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -50,6 +54,25 @@ def _slack_active(levels: np.ndarray, h_min: float, h_max: float, tol: float = 1
     """True if a predicted level x_1..x_N violates the level bounds (a slack is in use)."""
     x = levels[1:]
     return bool(x.size and (x.min() < h_min - tol or x.max() > h_max + tol))
+
+
+@contextlib.contextmanager
+def stdout_lines() -> Iterator[list[str]]:
+    """The lines written to file descriptor 1 (C code included) inside the block; the
+    list is filled when the block ends."""
+    lines: list[str] = []
+    sys.stdout.flush()
+    saved = os.dup(1)
+    with tempfile.TemporaryFile(mode="w+") as capture:
+        os.dup2(capture.fileno(), 1)
+        try:
+            yield lines
+        finally:
+            sys.stdout.flush()
+            os.dup2(saved, 1)
+            os.close(saved)
+            capture.seek(0)
+            lines.extend(line.rstrip("\n") for line in capture if line.strip())
 
 
 def solve_sequence(controller: RecedingHorizonController, problems: Sequence[Problem], cold: bool) -> SolveRecord:

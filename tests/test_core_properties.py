@@ -2,7 +2,8 @@
 
 Whatever the level estimate, previous input, disturbance estimate and reference,
 NMPC and LMPC return a finite flow within the input bounds and the rate bounds
-(SPEC section 3), and the NMPC's SQP agrees with a tightly converged IPOPT.
+(SPEC section 3), and the NMPC's SQP agrees with a tightly converged IPOPT on every
+problem, the nearly empty tank included.
 """
 import math
 
@@ -42,7 +43,7 @@ def lmpc():
 
 @pytest.fixture(scope='module')
 def ipopt():
-    return NMPC(PARAMS, SETTINGS.replace(nmpc_tol=1e-12, nmpc_max_iter=3000), solver='ipopt')
+    return NMPC(PARAMS, SETTINGS.replace(nmpc_tol=1e-12, nmpc_max_iter=3000), solver='ipopt', time_limited=False)
 
 
 def check_admissible(sol: MPCSolution, u_prev: float) -> None:
@@ -82,13 +83,13 @@ def test_controllers_admissible_without_reset(nmpc, lmpc, x0, u_prev, d, referen
         check_admissible(controller.solve(x0, u_prev, d, reference), u_prev)
 
 
-def compare_with_ipopt(nmpc, ipopt, level_strategy, reference_strategy, max_examples):
+def compare_with_ipopt(nmpc, ipopt, level_strategy, reference_strategy, max_examples, disturbance_strategy=disturbances):
     """Solve the same random problems, from a cold start, with the SQP and with IPOPT."""
     outcomes = []
 
     @settings(max_examples=max_examples, deadline=None, derandomize=True, database=None,
               suppress_health_check=[HealthCheck.too_slow])
-    @given(x0=level_strategy, u_prev=flows, d=disturbances, reference=reference_strategy)
+    @given(x0=level_strategy, u_prev=flows, d=disturbance_strategy, reference=reference_strategy)
     def compare(x0, u_prev, d, reference):
         nmpc.reset()
         ipopt.reset()
@@ -108,31 +109,26 @@ def compare_with_ipopt(nmpc, ipopt, level_strategy, reference_strategy, max_exam
 
 
 def test_nmpc_first_move_equals_ipopt(nmpc, ipopt):
-    """Whole domain of the other property tests: x0, r in [0, 2], u_prev in [0, 0.1], d in [-0.05, 0.05]."""
+    """Whole domain of the other property tests: x0, r in [0, 2], u_prev in [0, 0.1],
+    d in [-0.05, 0.05], empty tank included. (With the hard level floor of the Euler
+    model the nearly empty tank's NLP had optima on the floor's kink, where IPOPT hit
+    its iteration limit and the two solvers returned different points; the smooth floor
+    of tank_mpc.nmpc.design_level removed both.)"""
     outcomes, both, mismatches, sqp_ok = compare_with_ipopt(nmpc, ipopt, levels, references, 250)
-    assert len(both) >= 100, (len(both), len(outcomes))
-    # The SQP solves nearly every problem from a cold start. (It used to fail on every later
-    # problem once one QP had failed, as qpOASES kept its broken hot-start state.)
-    assert sqp_ok >= 0.85 * len(outcomes), (sqp_ok, len(outcomes))
-    # Where the tank is (nearly) empty and the reference too, the Euler NLP has several
-    # local minima (the model is unstable below 5.6 mm) and both solvers return a KKT
-    # point; the first moves then agree only to ~1e-4. Everywhere else they agree to 1e-6.
-    near_empty = [m for (data, a, b), m in zip(
-        [(d, a, b) for d, a, b in both if abs(a.u - b.u) > 1e-6], mismatches)
-        if min(data[0], min(np.atleast_1d(data[3]))) < 0.1]
-    elsewhere = [m for m in mismatches if m not in near_empty]
-    assert not elsewhere, f'{len(elsewhere)} of {len(both)} differ by > 1e-6 away from empty:\n' + '\n'.join(elsewhere)
-    assert len(near_empty) <= 0.03 * len(both), '\n'.join(near_empty)
+    failed = [f'x0={data[0]!r} u_prev={data[1]!r} d={data[2]!r} r={data[3]}: sqp {a.solver_status}, ipopt {b.solver_status}'
+              for data, a, b in outcomes if not (a.success and b.success)]
+    assert not failed, f'{len(failed)} of {len(outcomes)} not solved:\n' + '\n'.join(failed)
+    assert not mismatches, f'{len(mismatches)} of {len(both)} differ by > 1e-6:\n' + '\n'.join(mismatches)
 
 
-def test_nmpc_first_move_equals_ipopt_away_from_empty(nmpc, ipopt):
-    """Levels and references of at least 10 cm: the predictions stay clear of the nearly
-    empty tank, where the Euler model with T_s = 2 s is unstable (|1 + a(h)*T_s| > 1 for
-    h < 5.6 mm) and the NLP has several local minima."""
-    high = st.floats(0.1, 2.0, allow_nan=False)
-    high_references = st.one_of(high, st.lists(high, min_size=N, max_size=N).map(np.array))
-    outcomes, both, mismatches, sqp_ok = compare_with_ipopt(nmpc, ipopt, high, high_references, 250)
-    assert len(both) >= 0.98 * len(outcomes), (len(both), len(outcomes))
+def test_nmpc_first_move_equals_ipopt_on_cold_states(nmpc, ipopt):
+    """The benchmark's random cold states: x0 in [0.02, 2] m, u_prev in [0, 0.1],
+    d in [-0.04, 0.04], r_k in [0.02, 1.98], reset before each solve."""
+    cold_levels = st.floats(0.02, 2.0, allow_nan=False)
+    cold_references = st.lists(st.floats(0.02, 1.98, allow_nan=False), min_size=N, max_size=N).map(np.array)
+    outcomes, both, mismatches, sqp_ok = compare_with_ipopt(
+        nmpc, ipopt, cold_levels, cold_references, 250, st.floats(-0.04, 0.04, allow_nan=False))
+    assert len(both) == len(outcomes), (len(both), len(outcomes))
     assert not mismatches, f'{len(mismatches)} of {len(both)} differ by > 1e-6:\n' + '\n'.join(mismatches)
 
 

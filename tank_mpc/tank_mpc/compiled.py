@@ -22,12 +22,15 @@ every argument to a CasADi matrix). ``ctypes`` releases the GIL during the call.
 """
 from __future__ import annotations
 
+import atexit
 import ctypes
 import hashlib
 import os
 import shutil
 import subprocess
 import tempfile
+import threading
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,6 +47,23 @@ COMPILER_ENV = "TANK_MPC_COMPILER"
 CACHE_ENV = "TANK_MPC_CACHE_DIR"
 #: Longest a compilation may take [s]; a slower one counts as failed.
 COMPILE_TIMEOUT = 600.0
+#: Age [s] after which a work directory left in the cache (by a killed process) is removed.
+STALE_AGE = 3600.0
+
+_running: dict[subprocess.Popen, Path] = {}
+_running_lock = threading.Lock()
+
+
+@atexit.register
+def _stop_compilers() -> None:
+    """A process that ends while a compiler runs for it stops the compiler and removes its
+    work directory (the library is built again by the next process that needs it)."""
+    with _running_lock:
+        for process, directory in _running.items():
+            process.kill()
+            process.wait()
+            shutil.rmtree(directory, ignore_errors=True)
+        _running.clear()
 
 
 def compiler() -> str | None:
@@ -139,6 +159,7 @@ def generate(function: ca.Function) -> Source | None:
     cache = cache_dir()
     try:
         cache.mkdir(parents=True, exist_ok=True)
+        _remove_stale(cache)
         directory = Path(tempfile.mkdtemp(prefix=f".{name}-", dir=cache))
         source = directory / f"{name}.c"
         generator = ca.CodeGenerator(source.name, {"with_header": False})
@@ -153,13 +174,37 @@ def generate(function: ca.Function) -> Source | None:
     return Source(name, directory, source, command, cache / f"{name}-{digest}.so", inputs, outputs)
 
 
+def _remove_stale(cache: Path) -> None:
+    for entry in cache.glob(".*-*"):
+        try:
+            if entry.is_dir() and time.time() - entry.stat().st_mtime > STALE_AGE:
+                shutil.rmtree(entry, ignore_errors=True)
+        except OSError:
+            pass
+
+
+def _compile(source: Source, built: Path) -> None:
+    process = subprocess.Popen([*source.command, str(source.source), "-o", str(built), "-lm"],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    with _running_lock:
+        _running[process] = source.directory
+    try:
+        if process.wait(COMPILE_TIMEOUT) != 0:
+            raise subprocess.CalledProcessError(process.returncode, process.args)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+        with _running_lock:
+            _running.pop(process, None)
+
+
 def build(source: Source) -> CompiledFunction | None:
     """Compile ``source`` unless its library is cached, load it; None if that failed."""
     try:
         if not source.library.exists():
             built = source.directory / f"{source.name}.so"
-            subprocess.run([*source.command, str(source.source), "-o", str(built), "-lm"], check=True,
-                           capture_output=True, timeout=COMPILE_TIMEOUT)
+            _compile(source, built)
             os.replace(built, source.library)
         return CompiledFunction(source.library, source.name, source.inputs, source.outputs)
     except (OSError, subprocess.SubprocessError, RuntimeError, AttributeError):

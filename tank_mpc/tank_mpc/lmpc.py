@@ -12,6 +12,13 @@ the interface: v = (u_0, dx_1, s_1, ..., u_{N-1}, dx_N, s_N)::
 
 The input is scaled, u_k = q_span * v_u (q_span = q_max - q_min), so that all
 variables are O(1) and OSQP converges in few iterations.
+
+The cost is the stage cost :data:`tank_mpc.cost.STAGE_COST` summed over the horizon
+(:func:`tank_mpc.cost.horizon_cost`) on the levels h_L + dx_k, written on these
+variables in CasADi; at build time automatic differentiation gives its Hessian
+P = d^2J/dv^2 (constant) and its gradient at v = 0, q = q_0 + G*pp, affine in the
+sample's parameters pp = (dx_0, u_{-1}, r_0..r_{N-1}) (q_0 and G constant), so that
+J(v) = 1/2 v'Pv + q'v + J(0) exactly.
 P and A are constant (they hold only a_d, b_d and the weights) and are
 factorised once; each sample only q, l and u change (x_0, u_{-1}, d, r_k), and
 only their entries that depend on the sample are written (into copies of
@@ -22,11 +29,13 @@ from __future__ import annotations
 
 import time
 
+import casadi as ca
 import numpy as np
 import osqp
 import scipy.sparse as sp
 
 from tank_mpc.base import RecedingHorizonController
+from tank_mpc.cost import horizon_cost, weights
 from tank_mpc.settings import MPCSettings, MPCSolution
 from tank_plant.model import LinearModel, TankParameters, linearise
 
@@ -43,17 +52,10 @@ class LMPC(RecedingHorizonController):
         n = 3 * N
         iu, ix, isl = np.arange(0, n, 3), np.arange(1, n, 3), np.arange(2, n, 3)
         self._iu, self._ix, self._isl = iu, ix, isl
-        # Cost: Q_x sum_{k=1}^{N-1} dx_k^2 + Q_u sum_k (u_k - u_{k-1})^2 + rho_2 s^2 (times 2 for OSQP's 1/2).
-        P = sp.lil_matrix((n, n))
-        for k in range(N):
-            if k + 1 <= N - 1:
-                P[ix[k], ix[k]] += 2.0 * st.Q_x
-            P[isl[k], isl[k]] += 2.0 * st.rho_2
-            P[iu[k], iu[k]] += 2.0 * st.Q_u
-            if k >= 1:
-                P[iu[k - 1], iu[k - 1]] += 2.0 * st.Q_u
-                P[iu[k], iu[k - 1]] -= 2.0 * st.Q_u
-                P[iu[k - 1], iu[k]] -= 2.0 * st.Q_u
+        scale = np.ones(n)
+        scale[iu] = params.q_max - params.q_min
+        self._scale = scale
+        P, self._q0, self._q_gain = self._quadratic_cost(scale)
         rows: list[dict[int, float]] = []
         for k in range(N):
             dyn = {ix[k]: 1.0, iu[k]: -m.b_d}
@@ -68,12 +70,8 @@ class LMPC(RecedingHorizonController):
             for j, value in row.items():
                 A[i, j] = value
         self._rows_per_stage = 6
-        scale = np.ones(n)
-        scale[iu] = params.q_max - params.q_min
-        self._scale = scale
-        D = sp.diags(scale)
-        self._P = sp.triu((D @ P.tocsc() @ D).tocsc(), format="csc")
-        self._A = (A.tocsc() @ D).tocsc()
+        self._P = sp.triu(P, format="csc")
+        self._A = (A.tocsc() @ sp.diags(scale)).tocsc()
         self._solver = osqp.OSQP()
         self._solver.setup(
             self._P, np.zeros(n), self._A, np.zeros(len(rows)), np.zeros(len(rows)),
@@ -82,17 +80,45 @@ class LMPC(RecedingHorizonController):
         )
         self._templates(params)
 
+    def _quadratic_cost(self, scale: np.ndarray) -> tuple[sp.csc_matrix, np.ndarray, tuple[np.ndarray, ...]]:
+        """P, q_0 and the nonzeros (rows, columns, values) of G of the module docstring, by
+        automatic differentiation of the horizon cost on the scaled variables v."""
+        N, m = self.N, self.model
+        v = ca.SX.sym("v", 3 * N)
+        pp = ca.SX.sym("pp", N + 2)  # dx_0, u_{-1}, r_0..r_{N-1}
+        dx0, u_prev, r = pp[0], pp[1], pp[2:]
+        x = v[self._ix]
+        levels = [m.h_L + dx0] + [m.h_L + x[k] for k in range(N - 1)]
+        inputs = [scale[i] * v[i] for i in self._iu]
+        cost = horizon_cost(levels, ca.vertsplit(r), inputs, u_prev, ca.vertsplit(v[self._isl]), weights(self.settings))
+        hessian, gradient = ca.hessian(cost, v)
+        gradient_at_0 = ca.substitute(gradient, v, ca.DM.zeros(3 * N))
+        derivatives = ca.Function("lmpc_cost_derivatives", [pp], [hessian, gradient_at_0, ca.jacobian(gradient_at_0, pp)])
+        P, q0, G = derivatives(ca.DM.zeros(N + 2))
+        G = sp.csc_matrix(G.sparse())
+        G.eliminate_zeros()
+        coo = G.tocoo()
+        return sp.csc_matrix(P.sparse()), np.asarray(q0, dtype=float).ravel(), (coo.row, coo.col, coo.data)
+
     def _templates(self, p: TankParameters) -> None:
-        """The constant parts of q, l, u and the indices of the entries that change."""
+        """The constant parts of l, u and the indices of the entries that change."""
         N, m, st, inf = self.N, self.model, self.settings, np.inf
-        q = np.zeros(3 * N)
-        q[self._isl] = st.rho_1
-        self._q_template = q * self._scale
-        self._q_ref_gain = -2.0 * st.Q_x * self._scale[self._ix[: N - 1]]  # times (r_{k+1} - h_L)
-        self._q_rate_gain = -2.0 * st.Q_u * self._scale[self._iu[0]]  # times u_{-1}
+        self._pp = np.zeros(N + 2)
         self._l_template = np.tile([0.0, st.dq_min, st.h_min - m.h_L, -inf, p.q_min, 0.0], N)
         self._u_template = np.tile([0.0, st.dq_max, inf, st.h_max - m.h_L, p.q_max, inf], N)
         self._dyn_rows = np.arange(0, self._rows_per_stage * N, self._rows_per_stage)
+
+    def qp_objective(self, x0: float, u_prev: float, d: float, reference: np.ndarray, inputs: np.ndarray,
+                     levels: np.ndarray, slacks: np.ndarray) -> float:
+        """1/2 v'Pv + q'v of the QP at the trajectory ``inputs`` u_0..u_{N-1} [m^3/s],
+        ``levels`` x_1..x_N [m], ``slacks`` s_1..s_N [m] (J(v) - J(0), module docstring)."""
+        v = np.zeros(3 * self.N)
+        v[self._iu] = np.asarray(inputs, dtype=float) / self._scale[self._iu]
+        v[self._ix] = np.asarray(levels, dtype=float) - self.model.h_L
+        v[self._isl] = slacks
+        q = self._vectors(x0, u_prev, d, np.broadcast_to(np.asarray(reference, dtype=float), (self.N,)))[0]
+        P = self._P + sp.triu(self._P, k=1).T
+        return float(0.5 * v @ (P @ v) + q @ v)
 
     def predict(self, x0: float, inputs: np.ndarray, d: float) -> np.ndarray:
         m = self.model
@@ -105,12 +131,12 @@ class LMPC(RecedingHorizonController):
         self._solver.warm_start(x=np.zeros(3 * self.N), y=np.zeros(self._A.shape[0]))
 
     def _vectors(self, x0: float, u_prev: float, d: float, r: np.ndarray) -> tuple[np.ndarray, ...]:
-        """q (scaled), l, u of this sample: dynamics rows b_d*(d - q_L) (+ a_d*dx_0 at k = 0),
-        the k = 0 rate row shifted by u_prev, the tracking and rate terms of q."""
-        m = self.model
-        q = self._q_template.copy()
-        q[self._ix[: self.N - 1]] = self._q_ref_gain * (r[1:] - m.h_L)
-        q[self._iu[0]] = self._q_rate_gain * u_prev
+        """q (scaled) = q_0 + G*pp, l, u of this sample: dynamics rows b_d*(d - q_L)
+        (+ a_d*dx_0 at k = 0), the k = 0 rate row shifted by u_prev."""
+        m, pp = self.model, self._pp
+        pp[0], pp[1], pp[2:] = x0 - m.h_L, u_prev, r
+        rows, columns, values = self._q_gain
+        q = self._q0 + np.bincount(rows, weights=values * pp[columns], minlength=self._q0.size)
         l, u = self._l_template.copy(), self._u_template.copy()
         l[self._dyn_rows] = u[self._dyn_rows] = m.b_d * (d - m.q_L)
         l[0] = u[0] = l[0] + m.a_d * (x0 - m.h_L)

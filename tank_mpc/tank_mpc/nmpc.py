@@ -20,8 +20,9 @@ is Euler's exactly above 3/2*h_s (8.4 mm).
 **NLP.** Multiple shooting with the input scaled to [0, 1] (u = q_min +
 q_span*v, q_span = q_max - q_min, so that all variables are O(1)),
 w = (v_0, x_1, s_1, ..., v_{N-1}, x_N, s_N), interleaved per stage (banded KKT
-matrices); the objective is :func:`tank_mpc.cost.horizon_cost` of the stage cost
-:data:`tank_mpc.cost.STAGE_COST`; per stage the rows (x_{k+1} - x+(x_k, u_k, d) = 0,
+matrices); the objective is the sum over the stages of the stage cost
+:data:`tank_mpc.cost.STAGE_COST` (one call a stage, :func:`_stage_function`); per
+stage the rows (x_{k+1} - x+(x_k, u_k, d) = 0,
 dq_min <= u_k - u_{k-1} <= dq_max, x_{k+1} + s_{k+1} >= h_min, x_{k+1} - s_{k+1} <=
 h_max); bounds 0 <= v_k <= 1, s_k >= 0. Every number enters as a parameter,
 p = (x_0, u_{-1}, d, r_0..r_{N-1}, weights, tank, limits), so one NLP (and one
@@ -34,12 +35,15 @@ active-set QP solver qrqp, code-generated with the solver function around it
 (cold-start guess, warm-start shift, KKT residuals) and compiled with the
 machine's C compiler (:mod:`tank_mpc.compiled`, cached per user); until the
 library is compiled (in a background thread, once per machine), or where there is
-no compiler, the same function runs in-process. Cold start: the held input rolled
-out through the design model, the slacks at the violation, the multipliers from
-the adjoint recursion at that point, so a held input that is already optimal (a
-steady state, a saturated fill) is recognised at once. Success is decided on the
+no compiler, the same function runs in-process. Warm start: the previous primal-dual
+solution shifted by one stage. Cold start (after ``reset()``, a failure, or when the
+warm start fails): the input moved at the rate limit towards the steady flow of
+the reference and rolled out through the design model (:func:`_rollout`), with
+multipliers that make the Lagrangian stationary there (:func:`_adjoint_guess`);
+then the same point with the cost's multipliers. Success is decided on the
 returned point: constraint violation, Lagrangian gradient and complementarity all
-within 10x ``nmpc.tolerance``. ``sqp`` serves horizons up to
+within 10x ``nmpc.tolerance``. CasADi's generated SQP does not count its
+iterations: ``MPCSolution.iterations`` is -1 for sqp. No solver prints anything. ``sqp`` serves horizons up to
 :data:`SQP_MAX_HORIZON`; longer ones are served by ``fatrop``.
 ``fatrop``: structure-exploiting interior point (Riccati recursion, cost linear in
 N) on the NLP in optimal-control form (stage k holds the controls (v_k, s_{k+1})
@@ -59,6 +63,7 @@ applies.
 """
 from __future__ import annotations
 
+import functools
 import math
 import threading
 import time
@@ -71,7 +76,7 @@ import numpy as np
 
 from tank_mpc.base import RecedingHorizonController
 from tank_mpc.compiled import CompiledFunction, Source, build, generate
-from tank_mpc.cost import WEIGHT_NAMES, horizon_cost, weights
+from tank_mpc.cost import STAGE_COST, WEIGHT_NAMES, weights
 from tank_mpc.settings import MPCSettings, MPCSolution
 from tank_plant.model import TankParameters, level_rate
 
@@ -94,6 +99,8 @@ TANK_FIELDS = ("k_v", "h_max", "R1", "R2", "q_min", "q_max", "T_s")
 LIMIT_FIELDS = ("dq_min", "dq_max", "h_min", "h_max")
 #: Success threshold of the KKT residuals, as a multiple of ``nmpc.tolerance``.
 KKT_FACTOR = 10.0
+#: Distance (scaled input) within which the cold start counts an input bound or rate row active.
+ACTIVE_TOLERANCE = 1e-12
 #: Iteration limit of each QP of the SQP (qrqp cycles on some degenerate QPs; the
 #: SQP recovers from a QP cut off after this many iterations).
 QP_MAX_ITERATIONS = 50
@@ -139,26 +146,42 @@ class _Formulation:
     v: int
     x: int
     s: int
+    c: int | None = None  # offset of the copy c_{k+1} = v_k of the optimal-control form
 
     @property
     def N(self) -> int:
         return self.nlp["x"].shape[0] // self.stage
 
+    def pack(self, v: np.ndarray, levels: np.ndarray, slacks: np.ndarray) -> np.ndarray:
+        """w of the scaled inputs v_0..v_{N-1}, the levels x_1..x_N and the slacks s_1..s_N."""
+        w = np.zeros(self.nlp["x"].shape[0])
+        w[self.v::self.stage], w[self.x::self.stage], w[self.s::self.stage] = v, levels, slacks
+        if self.c is not None:
+            w[self.c::self.stage] = v
+        return w
+
 
 class _Parameters:
-    """The symbols of p = (x_0, u_{-1}, d, r_0..r_{N-1}, weights, tank, limits) and the
-    numeric layout of the constant part."""
+    """The symbols of p = (x_0, u_{-1}, d, r_0..r_{N-1}, const), const = (weights, tank,
+    limits) the part that is constant over a run, and its numeric layout."""
+
+    SIZE = len(WEIGHT_NAMES) + len(TANK_FIELDS) + len(LIMIT_FIELDS)
 
     def __init__(self, N: int) -> None:
         self.N = N
         self.x0, self.u_prev, self.d = ca.SX.sym("x0"), ca.SX.sym("u_prev"), ca.SX.sym("d")
         self.r = ca.SX.sym("r", N)
-        self.w = ca.SX.sym("weights", len(WEIGHT_NAMES))
-        tank = ca.SX.sym("tank", len(TANK_FIELDS))
-        self.tank = SimpleNamespace(**dict(zip(TANK_FIELDS, ca.vertsplit(tank))))
-        limits = ca.SX.sym("limits", len(LIMIT_FIELDS))
-        self.limits = SimpleNamespace(**dict(zip(LIMIT_FIELDS, ca.vertsplit(limits))))
-        self.vector = ca.vertcat(self.x0, self.u_prev, self.d, self.r, self.w, tank, limits)
+        self.const = ca.SX.sym("const", self.SIZE)
+        self.w, self.tank, self.limits = self.split(self.const)
+        self.vector = ca.vertcat(self.x0, self.u_prev, self.d, self.r, self.const)
+
+    @staticmethod
+    def split(const: ca.SX) -> tuple[ca.SX, SimpleNamespace, SimpleNamespace]:
+        """The weights (a vector), the tank and the limits (namespaces of scalars) in ``const``."""
+        n_w, n_t = len(WEIGHT_NAMES), len(TANK_FIELDS)
+        tank = SimpleNamespace(**dict(zip(TANK_FIELDS, ca.vertsplit(const[n_w:n_w + n_t]))))
+        limits = SimpleNamespace(**dict(zip(LIMIT_FIELDS, ca.vertsplit(const[n_w + n_t:]))))
+        return const[:n_w], tank, limits
 
     @staticmethod
     def tank_index(N: int, field: str) -> int:
@@ -167,9 +190,45 @@ class _Parameters:
 
     @staticmethod
     def constant(params: TankParameters, settings: MPCSettings) -> np.ndarray:
-        """The part of p after r: weights, tank, limits."""
+        """The numbers of const: weights, tank, limits."""
         return np.concatenate((weights(settings), [getattr(params, f) for f in TANK_FIELDS],
                                [getattr(settings, f) for f in LIMIT_FIELDS]))
+
+
+@functools.lru_cache(maxsize=None)
+def _stage_function() -> ca.Function:
+    """One stage: (x_k, c_k, v_k, s_{k+1}, r_k, d, const) -> (stage cost l, predicted level
+    f = x+(x_k, u_k, d)) with c_k the scaled previous input (u = q_min + q_span*v). The NLPs
+    call it once a stage (building them from CasADi operations in Python took seconds at
+    N = 400)."""
+    x, c, v, s, r, d = (ca.SX.sym(name) for name in ("x", "c", "v", "s", "r", "d"))
+    const = ca.SX.sym("const", _Parameters.SIZE)
+    w, tank, _ = _Parameters.split(const)
+    q_span = tank.q_max - tank.q_min
+    u, u_prev = tank.q_min + q_span * v, tank.q_min + q_span * c
+    return ca.Function("nmpc_stage", [x, c, v, s, r, d, const],
+                       [STAGE_COST(x, r, u, u_prev, s, w), design_step(x, u, d, tank)],
+                       ["x", "c", "v", "s", "r", "d", "const"], ["cost", "f"])
+
+
+def _rollout(p: _Parameters) -> tuple[list[ca.SX], list[ca.SX]]:
+    """The cold start's inputs v_0..v_{N-1} (scaled) and levels x_1..x_N: the input moves
+    at the rate limit from u_{-1} towards the steady flow of each reference level,
+    k_v*sqrt(r_k) - d (within the input bounds), and the levels follow through the design
+    model. Holding u_{-1} instead drove the levels of a long horizon far below the tank
+    (x_N = -64 m at N = 400 on a draining tank), where the slack penalty made the Hessian
+    strongly indefinite and fatrop crawled for 100 iterations."""
+    stage, tank, lim = _stage_function(), p.tank, p.limits
+    q_span = tank.q_max - tank.q_min
+    inputs, levels, x, u = [], [], p.x0, p.u_prev
+    for k in range(p.N):
+        target = ca.fmin(ca.fmax(tank.k_v * ca.sqrt(ca.fmax(p.r[k], 0.0)) - p.d, tank.q_min), tank.q_max)
+        u = ca.fmin(ca.fmax(u + ca.fmin(ca.fmax(target - u, lim.dq_min), lim.dq_max), tank.q_min), tank.q_max)
+        v = (u - tank.q_min) / q_span
+        x = stage(x, v, v, 0.0, 0.0, p.d, p.const)[1]
+        inputs.append(v)
+        levels.append(x)
+    return inputs, levels
 
 
 def _slack_guess(x: Any, lim: SimpleNamespace) -> Any:
@@ -179,15 +238,15 @@ def _slack_guess(x: Any, lim: SimpleNamespace) -> Any:
 def _interleaved(N: int) -> _Formulation:
     """w = (v_k, x_{k+1}, s_{k+1})_k; rows (dynamics, rate, level >=, level <=)_k."""
     p = _Parameters(N)
-    tank, lim = p.tank, p.limits
-    q_span = tank.q_max - tank.q_min
+    lim, stage = p.limits, _stage_function()
+    q_span = p.tank.q_max - p.tank.q_min
     v, x, s = ca.SX.sym("v", N), ca.SX.sym("x", N), ca.SX.sym("s", N)
-    u = tank.q_min + q_span * v
-    xs, vs = ca.vertcat(p.x0, x), ca.vertcat((p.u_prev - tank.q_min) / q_span, v)
-    cost = horizon_cost(ca.vertsplit(xs[:N]), ca.vertsplit(p.r), ca.vertsplit(u), p.u_prev, ca.vertsplit(s), p.w)
-    g = []
+    xs, vs = ca.vertcat(p.x0, x), ca.vertcat((p.u_prev - p.tank.q_min) / q_span, v)
+    cost, g = 0, []
     for k in range(N):
-        g += [x[k] - design_step(xs[k], u[k], p.d, tank), vs[k + 1] - vs[k], x[k] + s[k], x[k] - s[k]]
+        l_k, f_k = stage(xs[k], vs[k], v[k], s[k], p.r[k], p.d, p.const)
+        cost += l_k
+        g += [x[k] - f_k, v[k] - vs[k], x[k] + s[k], x[k] - s[k]]
     w = ca.vertcat(*[ca.vertcat(v[k], x[k], s[k]) for k in range(N)])
     nlp = {"x": w, "p": p.vector, "f": cost, "g": ca.vertcat(*g)}
     inf = math.inf
@@ -199,17 +258,18 @@ def _interleaved(N: int) -> _Formulation:
 
 
 def _adjoint_guess(nlp: dict[str, Any], p: _Parameters, N: int) -> ca.Function:
-    """Cold starts of the interleaved NLP: v_k = v_{-1} held, x rolled out through the
-    design model, s at the level violation, with two sets of multipliers (CasADi's
+    """Cold starts of the interleaved NLP: the inputs and levels of :func:`_rollout`, s
+    at the level violation, with two sets of multipliers (CasADi's
     L = f + lam_g'g + lam_x'w):
 
     * ``adjoint``: those that make the Lagrangian stationary there, for each stage k
       from the last: the slack's (lam_x(s) = -dl/ds, no level bound violated), the
-      dynamics row's from dL/dx_{k+1} = 0, and the input bound's -dL/dv_k if v_k sits
-      on a bound with that sign (the rate rows' are 0). A held input that is already
-      optimal (a steady state, a saturated fill) is then recognised at once; with
-      zero multipliers the SQP stalls there (its step is 0, the line search
-      rejects it and only damps the multiplier update).
+      dynamics row's from dL/dx_{k+1} = 0, and what dL/dv_k = 0 asks of v_k's input
+      bound or rate row, given to the one that is active with that sign (else 0). A
+      rollout that is already optimal (a steady state, a saturated fill, an inflow
+      cut at the rate limit) is then recognised at once; with zero multipliers the
+      SQP stalls there (its step is 0, the line search rejects it and only damps the
+      multiplier update).
     * ``cost``: only the slack bounds' (-rho_1), the dynamics rows' 0, so that the
       first Hessian is the cost's (a Gauss-Newton step). Where the rollout violates a
       level bound the adjoint multipliers carry the slack penalty back through the
@@ -217,17 +277,15 @@ def _adjoint_guess(nlp: dict[str, Any], p: _Parameters, N: int) -> ca.Function:
       diverged from 8 of 300 random cold states; these multipliers are used there
       instead of the adjoint ones, and as the second attempt after a failure.
     """
-    tank, lim = p.tank, p.limits
-    q_span = tank.q_max - tank.q_min
-    v_hold = (p.u_prev - tank.q_min) / q_span
-    levels, x = [], p.x0
-    for _ in range(N):
-        x = design_step(x, p.u_prev, p.d, tank)
-        levels.append(x)
-    w0 = ca.vertcat(*[ca.vertcat(v_hold, x_k, _slack_guess(x_k, lim)) for x_k in levels])
+    lim = p.limits
+    inputs, levels = _rollout(p)
+    w0 = ca.vertcat(*[ca.vertcat(v_k, x_k, _slack_guess(x_k, lim)) for v_k, x_k in zip(inputs, levels)])
     w = nlp["x"]
     grad, jac = ca.substitute([ca.gradient(nlp["f"], w), ca.jacobian(nlp["g"], w)], [w], [w0])
     lam_x, lam_g = [ca.SX(0)] * (3 * N), [ca.SX(0)] * (4 * N)
+    q_span = p.tank.q_max - p.tank.q_min
+    rate_low, rate_high = lim.dq_min / q_span, lim.dq_max / q_span
+    previous = [(p.u_prev - p.tank.q_min) / q_span, *inputs[:-1]]
     mu_next = ca.SX(0)  # multiplier of the dynamics row of stage k + 1
     for k in reversed(range(N)):
         iv, ix, isl = 3 * k, 3 * k + 1, 3 * k + 2
@@ -240,8 +298,15 @@ def _adjoint_guess(nlp: dict[str, Any], p: _Parameters, N: int) -> ca.Function:
         next_term = jac[4 * (k + 1), ix] * mu_next if k + 1 < N else 0.0
         mu = -(grad[ix] + next_term + lam_g[low] + lam_g[high])
         lam_g[dyn] = mu
-        dL_dv = grad[iv] + jac[dyn, iv] * mu
-        lam_x[iv] = ca.if_else(v_hold <= 0.0, ca.fmin(-dL_dv, 0.0), ca.if_else(v_hold >= 1.0, ca.fmax(-dL_dv, 0.0), 0.0))
+        rate_next = lam_g[4 * (k + 1) + 1] if k + 1 < N else 0.0
+        needed = -(grad[iv] + jac[dyn, iv] * mu - rate_next)  # what lam_x(v_k) + lam_g(rate_k) must be
+        v_k, step = inputs[k], inputs[k] - previous[k]
+        on_bound = ca.logic_or(ca.logic_and(v_k <= ACTIVE_TOLERANCE, needed <= 0.0),
+                               ca.logic_and(v_k >= 1.0 - ACTIVE_TOLERANCE, needed >= 0.0))
+        on_rate = ca.logic_or(ca.logic_and(step <= rate_low + ACTIVE_TOLERANCE, needed <= 0.0),
+                              ca.logic_and(step >= rate_high - ACTIVE_TOLERANCE, needed >= 0.0))
+        lam_x[iv] = ca.if_else(on_bound, needed, 0.0)
+        lam_g[4 * k + 1] = ca.if_else(ca.logic_and(on_rate, ca.logic_not(on_bound)), needed, 0.0)
         mu_next = mu
     cost_lam_x = ca.repmat(ca.vertcat(0.0, 0.0, -p.w[WEIGHT_NAMES.index("rho_1")]), N)
     cost_lam_g = ca.DM.zeros(4 * N)
@@ -256,40 +321,32 @@ def _optimal_control_form(N: int) -> _Formulation:
     """w = (v_k, s_{k+1}, x_{k+1}, c_{k+1})_k, rows (x_{k+1} - f, c_{k+1} - v_k, v_k - c_k,
     f + s_{k+1}, f - s_{k+1})_k with f = x+(x_k, u_k, d), c_0 = v_{-1}: stage 0 has no
     state, every other stage the state (x_k, c_k), the controls (v_k, s_{k+1}) and 3
-    stage constraints, as fatrop's structure options say."""
+    stage constraints, as fatrop's structure options say. The previous input in the
+    stage cost is the state c_k, so that each stage cost is one stage's."""
     p = _Parameters(N)
-    tank, lim = p.tank, p.limits
-    q_span = tank.q_max - tank.q_min
-    x, c = p.x0, (p.u_prev - tank.q_min) / q_span
-    w, g, levels, inputs, slacks = [], [], [], [], []
+    lim, stage = p.limits, _stage_function()
+    q_span = p.tank.q_max - p.tank.q_min
+    x, c = p.x0, (p.u_prev - p.tank.q_min) / q_span
+    w, g, cost = [], [], 0
     for k in range(N):
         v_k, s_k, x_next, c_next = (ca.SX.sym(f"{name}_{k}") for name in ("v", "s", "x", "c"))
-        u_k = tank.q_min + q_span * v_k
-        f = design_step(x, u_k, p.d, tank)
-        levels.append(x)
-        inputs.append(u_k)
-        slacks.append(s_k)
+        l_k, f_k = stage(x, c, v_k, s_k, p.r[k], p.d, p.const)
+        cost += l_k
         w += [v_k, s_k, x_next, c_next]
-        g += [x_next - f, c_next - v_k, v_k - c, f + s_k, f - s_k]
+        g += [x_next - f_k, c_next - v_k, v_k - c, f_k + s_k, f_k - s_k]
         x, c = x_next, c_next
-    cost = horizon_cost(levels, ca.vertsplit(p.r), inputs, p.u_prev, slacks, p.w)
     nlp = {"x": ca.vertcat(*w), "p": p.vector, "f": cost, "g": ca.vertcat(*g)}
     inf = math.inf
     lbg = ca.repmat(ca.vertcat(0.0, 0.0, lim.dq_min / q_span, lim.h_min, -inf), N)
     ubg = ca.repmat(ca.vertcat(0.0, 0.0, lim.dq_max / q_span, inf, lim.h_max), N)
-    held, rolled = (p.u_prev - tank.q_min) / q_span, []
-    level = p.x0
-    for _ in range(N):
-        level = design_step(level, p.u_prev, p.d, tank)
-        rolled += [held, _slack_guess(level, lim), level, held]
-    w0 = ca.vertcat(*rolled)
+    w0 = ca.vertcat(*[ca.vertcat(v_k, _slack_guess(x_k, lim), x_k, v_k) for v_k, x_k in zip(*_rollout(p))])
     lam_x0 = ca.repmat(ca.vertcat(0.0, -p.w[WEIGHT_NAMES.index("rho_1")], 0.0, 0.0), N)
     lam_g0 = ca.DM.zeros(5 * N)
     guess = ca.Function("cold_start", [p.vector], [w0, lam_x0, lam_g0, lam_x0, lam_g0],
                         ["p"], ["w0", "lam_x0", "lam_g0", "cost_lam_x0", "cost_lam_g0"])
     return _Formulation(nlp, lbw=np.tile([0.0, 0.0, -inf, -inf], N), ubw=np.tile([1.0, inf, inf, inf], N),
                         bounds_g=ca.Function("bounds_g", [p.vector], [lbg, ubg]), guess=guess,
-                        stage=4, rows=5, v=0, x=2, s=1)
+                        stage=4, rows=5, v=0, x=2, s=1, c=3)
 
 
 def _kkt_residuals(form: _Formulation) -> ca.Function:
@@ -324,7 +381,7 @@ def _solver_options(solver: str, settings: MPCSettings, max_iter: int, budget: f
     if solver == "ipopt":
         return {
             "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
-            "ipopt.tol": settings.nmpc_tol, "ipopt.max_iter": max_iter, "ipopt.max_wall_time": budget,
+            "ipopt.tol": settings.nmpc_tol, "ipopt.max_iter": max_iter, "ipopt.max_wall_time": min(budget, 1e20),
             "ipopt.bound_relax_factor": 0.0, "ipopt.mu_strategy": "adaptive", "error_on_fail": False,
         }
     if solver == "fatrop":
@@ -399,12 +456,14 @@ class NMPC(RecedingHorizonController):
 
     ``solver`` is the one asked for; ``solver_name`` the one that serves (``fatrop``
     for ``sqp`` beyond :data:`SQP_MAX_HORIZON`, with the reason in ``solver_note``).
-    ``max_iterations`` is the iteration limit after the time-budget cap.
+    ``max_iterations`` is the iteration limit after the time-budget cap;
+    ``time_limited=False`` drops the time budget (for offline references only).
     """
 
     name = "nmpc"
 
-    def __init__(self, params: TankParameters, settings: MPCSettings, solver: str = "sqp") -> None:
+    def __init__(self, params: TankParameters, settings: MPCSettings, solver: str = "sqp",
+                 time_limited: bool = True) -> None:
         super().__init__(params, settings)
         if solver not in SOLVERS:
             raise ValueError(f"NMPC solver must be one of {SOLVERS}, got {solver!r}")
@@ -413,7 +472,7 @@ class NMPC(RecedingHorizonController):
             self.solver_name = "fatrop"
             self.solver_note = (f"nmpc.solver sqp serves mpc.horizon <= {SQP_MAX_HORIZON}; "
                                 f"mpc.horizon = {settings.N} is served by fatrop")
-        self.time_budget = settings.time_budget(params)
+        self.time_budget = settings.time_budget(params) if time_limited else math.inf
         self._form = (_optimal_control_form if self.solver_name == "fatrop" else _interleaved)(settings.N)
         self._p = np.concatenate((np.zeros(3 + settings.N), _Parameters.constant(params, settings)))
         self.max_iterations = settings.nmpc_max_iter
@@ -489,17 +548,19 @@ class NMPC(RecedingHorizonController):
     def _cap_iterations(self) -> None:
         """Measure the time per iteration of a cold solve and cap the iteration limit so
         that it fits :data:`BUDGET_FILL` of the time budget (module docstring)."""
-        if self.solver_name == "ipopt":
+        self.iteration_time = math.nan
+        if self.solver_name == "ipopt" or math.isinf(self.time_budget):
             return  # IPOPT keeps its own wall-time limit
         x0, u_prev, d, r = self._probe_problem()
         self._set_sample(x0, u_prev, d, r)
         w0, lam_x0, lam_g0 = (np.asarray(v, dtype=float).ravel() for v in self._form.guess(self._p)[:3])
-        start = time.perf_counter()
-        self._nlpsol(x0=w0, lam_x0=lam_x0, lam_g0=lam_g0, p=self._p, lbx=self._form.lbw, ubx=self._form.ubw,
-                     lbg=self._bounds_g[0], ubg=self._bounds_g[1])
-        elapsed = time.perf_counter() - start
-        iterations = max(int(self._nlpsol.stats().get("iter_count", 1)), 1)
-        per_iteration = elapsed / iterations
+        per_iteration = math.inf
+        for _ in range(2):  # the first call also allocates and warms the caches
+            start = time.perf_counter()
+            self._nlpsol(x0=w0, lam_x0=lam_x0, lam_g0=lam_g0, p=self._p, lbx=self._form.lbw, ubx=self._form.ubw,
+                         lbg=self._bounds_g[0], ubg=self._bounds_g[1])
+            elapsed = time.perf_counter() - start
+            per_iteration = min(per_iteration, elapsed / max(int(self._nlpsol.stats().get("iter_count", 1)), 1))
         self.iteration_time = per_iteration
         cap = int(BUDGET_FILL * self.time_budget / per_iteration)
         if cap < MIN_ITERATIONS:
@@ -513,6 +574,16 @@ class NMPC(RecedingHorizonController):
             self._build_nlpsol(cap)
 
     # -- solving -----------------------------------------------------------------------------
+    def objective(self, x0: float, u_prev: float, d: float, reference: Any, inputs: np.ndarray,
+                  levels: np.ndarray, slacks: np.ndarray) -> float:
+        """The NLP's objective at the trajectory ``inputs`` u_0..u_{N-1} [m^3/s], ``levels``
+        x_1..x_N [m], ``slacks`` s_1..s_N [m], for the sample's data."""
+        p = self.params
+        self._set_sample(x0, u_prev, d, np.broadcast_to(np.asarray(reference, dtype=float), (self.N,)))
+        v = (np.asarray(inputs, dtype=float) - p.q_min) / (p.q_max - p.q_min)
+        f = ca.Function("objective", [self._form.nlp["x"], self._form.nlp["p"]], [self._form.nlp["f"]])
+        return float(f(self._form.pack(v, levels, slacks), self._p))
+
     def predict(self, x0: float, inputs: np.ndarray, d: float) -> np.ndarray:
         levels = [x0]
         for u_k in inputs:
