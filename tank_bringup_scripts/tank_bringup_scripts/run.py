@@ -36,6 +36,9 @@ CLOCK_MODES = ("lockstep", "realtime", "accelerated")
 STOP_TIMEOUT = 4.5
 RECORDER_STOP_TIME = 1.5
 DEFAULT_DOMAIN_ID = 42
+#: Lockstep: wall seconds the plant waits for a sample's command and the controller for a
+#: sample's estimate before going on without it.
+LOCKSTEP_PATIENCE = 10.0
 #: Topics each node publishes: the recorder waits for them before the plant starts.
 NODE_TOPICS = {
     "reference_publisher": [],
@@ -160,6 +163,11 @@ def run_parameters(args: argparse.Namespace, config, bag: Path | None) -> dict:
         if args.clock != "realtime":
             waits.append("/clock")
         nodes["/**/recorder"] = {"bag": str(bag), "wait_for": waits, "use_sim_time": sim_time}
+    if args.clock == "lockstep":
+        # Lockstep is deterministic only while no wall-clock wait runs out: on a loaded machine
+        # a node may need longer than the interactive defaults for its message of a sample.
+        nodes["/**/plant"]["lockstep.step_timeout"] = LOCKSTEP_PATIENCE
+        nodes["/**/controller"]["estimate_wait"] = LOCKSTEP_PATIENCE
     return {name: {"ros__parameters": values} for name, values in nodes.items()}
 
 
