@@ -50,3 +50,28 @@ def _statuses(bag):
     from tank_bringup_scripts.bag_io import statuses
 
     return [s for s in statuses(bag, "/tank/controller") if "t_s" in s]
+
+
+@pytest.mark.parametrize("mode, estimator", [("ltv", "ekf"), ("nmpc", "mhe")])
+def test_ltv_and_mhe_same_flows_offline_and_through_the_graph(tmp_path, mode, estimator):
+    """The laboratory's controller and estimator in the ROS graph in lockstep compute what
+    the offline loop computes (the paper scenario's first 120 s, the step up included)."""
+    common = ["--mode", mode, "--estimator", estimator, "--duration", str(DURATION)]
+    env = ros_environment()
+    offline_csv, ros_csv = tmp_path / "offline.csv", tmp_path / "ros.csv"
+    simulate = NodeProcess([sys.executable, "-m", "tank_bringup_scripts.simulate", *common, "--csv", str(offline_csv)],
+                           env, tmp_path / "simulate.log")
+    run = NodeProcess([sys.executable, "-m", "tank_bringup_scripts.run", *common, "--clock", "lockstep", "--quiet",
+                       "--bag", str(tmp_path / "bag"), "--csv", str(ros_csv), "--domain-id", env["ROS_DOMAIN_ID"]],
+                      env, tmp_path / "run.log")
+    try:
+        assert simulate.wait(180) == 0, simulate.output()[-3000:]
+        assert run.wait(240) == 0, run.output()[-3000:]
+    finally:
+        simulate.stop()
+        run.stop()
+    offline, ros = ClosedLoopResult.read_csv(offline_csv), ClosedLoopResult.read_csv(ros_csv)
+    assert len(ros.t) == len(offline.t) == int(DURATION / T_S)
+    difference = np.max(np.abs(ros.inlet_flow - offline.inlet_flow))
+    print(f"{mode} with {estimator}: largest flow difference {difference:.3e} m^3/s")
+    assert difference <= 1e-9
