@@ -64,7 +64,7 @@ def offline_paper():
     from tank_estimator.filters import load_estimator_tuning
     from tank_mpc.settings import load_mpc_settings
     from tank_plant.model import load_tank_parameters
-    from tank_plant.modes import MODES
+    from support.limits import PAPER_MODES as MODES
 
     params, settings, tuning = load_tank_parameters(), load_mpc_settings(), load_estimator_tuning()
     return {mode: run_closed_loop(mode, paper_scenario(), params, settings, tuning) for mode in MODES}
@@ -79,7 +79,7 @@ def lockstep_runs(tmp_path_factory):
     from support.limits import T_S
     from support.runs import LockstepRun
     from tank_bringup_scripts.scenario import paper_scenario
-    from tank_plant.modes import MODES
+    from support.limits import PAPER_MODES as MODES
 
     base = tmp_path_factory.mktemp("lockstep")
     duration = paper_scenario().duration

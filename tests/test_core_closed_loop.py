@@ -12,7 +12,7 @@ from tank_estimator.filters import load_estimator_tuning
 from tank_mpc.reference import ReferenceProfile
 from tank_mpc.settings import load_mpc_settings
 from tank_plant.model import load_tank_parameters
-from tank_plant.modes import MODES
+from support.limits import PAPER_MODES as MODES
 
 RATE_TOL = 1e-9
 PARAMS, SETTINGS, SCENARIO = load_tank_parameters(), load_mpc_settings(), paper_scenario()

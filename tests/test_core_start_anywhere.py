@@ -11,6 +11,7 @@ from tank_estimator.filters import load_estimator_tuning, make_filter
 from tank_mpc.reference import ReferenceProfile
 from tank_mpc.settings import load_mpc_settings
 from tank_plant.model import load_tank_parameters, steady_state_flow
+from support.limits import PAPER_MODES
 from tank_plant.modes import MODES
 from tank_plant.process import resting_flow
 
@@ -79,7 +80,7 @@ def test_start_at_rest_anywhere_is_bumpless_offline(config, mode, h0):
     assert np.all(r.success)
 
 
-@pytest.mark.parametrize('mode', MODES)
+@pytest.mark.parametrize('mode', PAPER_MODES)
 def test_filling_an_empty_tank_overshoots_no_more_than_the_paper(config, offline_paper, mode):
     """From an empty tank with the inlet closed to the paper's upper level: the overshoot is
     the paper's step-up overshoot (both arrive saturated at q_max from below) within 0.01 mm."""

@@ -18,7 +18,7 @@ from support.limits import CONTROLLER_DEFAULTS, T_S
 from support.probe import Probe
 from support.processes import NodeProcess, wait_for
 from tank_bringup_scripts.scenario import paper_scenario
-from tank_plant.modes import MODES
+from support.limits import PAPER_MODES as MODES
 
 pytestmark = pytest.mark.ros
 

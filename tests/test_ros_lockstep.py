@@ -22,7 +22,7 @@ from tank_bringup_scripts.closed_loop import ClosedLoopResult
 from tank_bringup_scripts.scenario import paper_scenario
 from tank_mpc.settings import load_mpc_settings
 from tank_plant.model import load_tank_parameters
-from tank_plant.modes import MODES
+from support.limits import PAPER_MODES as MODES
 
 pytestmark = pytest.mark.ros
 

@@ -17,7 +17,7 @@ from support.probe import Probe
 from support.processes import ros_environment, wait_for
 from support.stacks import start_tanks
 from test_core_start_anywhere import BUMP_LIMIT, START_LEVELS, resting_disturbance
-from tank_plant.modes import MODES
+from support.limits import PAPER_MODES as MODES
 
 pytestmark = pytest.mark.ros
 

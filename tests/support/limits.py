@@ -60,3 +60,7 @@ def flow_violations(flows: list[float], initial: float | None = None) -> list[st
 def assert_flows_safe(flows: list[float], initial: float | None = None, what: str = "inlet_flow") -> None:
     problems = flow_violations(flows, initial)
     assert not problems, f"{what}: {len(problems)} violations, first: {problems[:5]}"
+
+#: The paper's two controllers: the tests that reproduce the paper run these; the
+#: laboratory's tests run every mode of tank_plant.modes.MODES.
+PAPER_MODES = ("nmpc", "lmpc")
