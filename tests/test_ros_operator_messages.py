@@ -42,7 +42,7 @@ def test_plant_logs_waiting_failsafe_engaged_and_released(ros_env, tmp_path, sto
 def test_realtime_progress_one_line_per_sample_in_sim_time(ros_env, tmp_path):
     params = tmp_path / "fast.yaml"
     params.write_text(yaml.safe_dump({"/**": {"ros__parameters": FAST}}))
-    run = NodeProcess([sys.executable, "-m", "tank_bringup_scripts.run", "--clock", "realtime", "--duration", "3",
+    run = NodeProcess([sys.executable, "-m", "tank_bringup_scripts.run", "--clock", "realtime", "--duration", "4",
                        "--params-file", str(params), "--domain-id", ros_env["ROS_DOMAIN_ID"]],
                       ros_env, tmp_path / "run.log", capture=True)
     try:
@@ -53,6 +53,7 @@ def test_realtime_progress_one_line_per_sample_in_sim_time(ros_env, tmp_path):
     assert lines, run.output()[-3000:]
     assert not any("nan" in line.lower() for line in lines), lines
     times = [float(re.match(r"\s*t =\s*([0-9.]+) /", line).group(1)) for line in lines]
-    assert times == sorted(set(times)), times  # one line per sample, in order
-    assert all(abs(t / 0.2 - round(t / 0.2)) < 1e-6 for t in times), times  # sim time t_k, not the wall clock
-    assert times[-1] < 3.0 and len(times) >= 10, times
+    # one line per sample from the first the run script sees (the real-time plant runs from its
+    # own start on), none skipped or repeated; sim time t_k, not the wall clock
+    assert len(times) >= 5 and all(abs((b - a) - 0.2) < 1e-6 for a, b in zip(times, times[1:])), times
+    assert all(abs(t / 0.2 - round(t / 0.2)) < 1e-6 for t in times) and times[-1] < 4.0, times
