@@ -39,7 +39,7 @@ def mhe(params, tuning):
     ({'window': 0}, 'estimator.mhe.window'),
     ({'window': 2.5}, 'estimator.mhe.window'),
     ({'window': True}, 'estimator.mhe.window'),
-    ({'d_max': 0.0}, 'estimator.mhe.disturbance_max'),
+    ({'d_max': -0.01}, 'estimator.mhe.disturbance_max'),
     ({'d_max': math.inf}, 'estimator.mhe.disturbance_max'),
     ({'arrival': 'guess'}, 'estimator.mhe.arrival_cost'),
     ({'max_iter': 0}, 'estimator.mhe.max_iterations'),
