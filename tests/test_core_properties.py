@@ -33,7 +33,9 @@ references = st.one_of(levels, st.lists(levels, min_size=N, max_size=N).map(np.a
 
 @pytest.fixture(scope='module')
 def nmpc():
-    return NMPC(PARAMS, SETTINGS)
+    # Correctness from any state, not the deadline (tests/test_core_nmpc.py times the budget):
+    # on a loaded machine a time-limited solve may be cut off before it converges.
+    return NMPC(PARAMS, SETTINGS, time_limited=False)
 
 
 @pytest.fixture(scope='module')
