@@ -74,13 +74,23 @@ def test_estimator_killed_and_restarted(stack_factory):
     assert max(stack.levels()) <= H_MAX
     # a command for every sample: the plant never went on without one
     assert "no command within" not in stack.processes["plant"].output()
+    # Keyed to the controller's own account of each sample (the age of the estimate it used),
+    # not to when the probe happened to receive the statuses.
     samples = stack.controller_samples()
-    dead = [s for s in samples if t_kill < s["wall"] < t_restart]
-    stale = [s for s in dead if s["level"] == ERROR]
+    age = [float(s["estimate_age_s"]) for s in samples]
+    first = next(i for i, s in enumerate(samples) if s["level"] == ERROR)
+    end = next((i for i in range(first, len(samples)) if samples[i]["level"] != ERROR), len(samples))
+    stale = samples[first:end]
     assert len(stale) >= 6 and all(s["message"] == "safe input: estimate stale" for s in stale), \
-        [(s["level"], s["message"]) for s in dead]
-    late = math.ceil(CONTROLLER_DEFAULTS["estimate_timeout"] / T_S)
-    assert len(dead) - len(stale) <= late, f"stale later than estimate_timeout ({late} samples)"
+        [(s["level"], s["message"]) for s in samples[first - 3:end + 1]]
+    assert samples[first]["wall"] > t_kill and end < len(samples), "stale before the kill, or never recovered"
+    held = first
+    while held > 0 and age[held - 1] > 0.5 * T_S:  # samples solved with the last estimate before it went stale
+        held -= 1
+    timeout = CONTROLLER_DEFAULTS["estimate_timeout"]
+    assert all(a <= timeout for a in age[held:first]) and age[first] > timeout, age[held - 1:first + 1]
+    late = math.ceil(timeout / T_S)
+    assert first - held <= late, f"stale later than estimate_timeout ({late} samples): ages {age[held:first + 1]}"
     flows = [float(s["inlet_flow_m3s"]) for s in stale]
     target = steady_flow(1.2) - float(stale[-1]["disturbance_estimate_m3s"])
     assert abs(flows[-1] - target) < 1e-9, (flows, target)

@@ -100,9 +100,13 @@ def test_readme_reference_commands_take_effect_every_time(ros_env, tmp_path, sto
         wait_for(lambda: expected in watch.references(), 10, "the README's trajectory taking effect")
     finally:
         client.close()
-    # each message once: the controller reports each reference exactly once
+    # each message once: the controller reports each of the test's references exactly once
+    # (the scenario's own trajectory, received as the stack started, at most once: the
+    # probe may have subscribed after it)
     references = watch.references()
-    assert len(references) == len(set(references)) == REPEATS + 1 + 1  # + the scenario's own trajectory
+    ours = [str([round(0.5 + 0.05 * i, 2)]) for i in range(REPEATS)] + [expected]
+    assert sorted(r for r in references if r in ours) == sorted(ours), references
+    assert len(references) - len(ours) <= 1, references
 
 
 def test_readme_inlet_flow_command_drives_the_plant(ros_env, tmp_path, stop_at_teardown):

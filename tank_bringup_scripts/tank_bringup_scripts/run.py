@@ -168,6 +168,7 @@ def run_parameters(args: argparse.Namespace, config, bag: Path | None) -> dict:
         # a node may need longer than the interactive defaults for its message of a sample.
         nodes["/**/plant"]["lockstep.step_timeout"] = LOCKSTEP_PATIENCE
         nodes["/**/controller"]["estimate_wait"] = LOCKSTEP_PATIENCE
+        nodes["/**/estimator"]["input_wait"] = LOCKSTEP_PATIENCE
     return {name: {"ros__parameters": values} for name, values in nodes.items()}
 
 

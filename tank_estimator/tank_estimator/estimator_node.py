@@ -135,9 +135,11 @@ class EstimatorNode(Node):
         msg.header.stamp = self.get_clock().now().to_msg()
         fields = estimate.fields()
         msg.name, msg.position = [n for n, _ in fields], [v for _, v in fields]
-        self.pub_estimate.publish(msg)
+        # state_estimate last: the controller's sample (and in lockstep the next /clock)
+        # waits for it, so every message of this sample goes out before the sample ends.
         self.pub_level.publish(Float64(data=estimate.level[self.active_model]))
         self.pub_disturbance.publish(Float64(data=estimate.disturbance[self.active_model]))
+        self.pub_estimate.publish(msg)
 
     def estimate_age(self) -> float:
         if self.last_good is None:

@@ -8,7 +8,10 @@ propagate with u(t)" shifted by half a sample: the same arithmetic.
 
 * A level waits for its sample's flow (whichever of the two arrives first waits for the
   other); :meth:`SamplePairing.expire` uses it without one after a wait (the caller's
-  clock), propagating with the last known flow.
+  clock), propagating with the last known flow. It does so on its second call past the
+  wait, not its first: a node calls it from a timer, and an executor that wakes up late
+  runs the overdue timer before the subscription callbacks of the messages that arrived
+  meanwhile, the sample's flow perhaps among them.
 * Impossible data is rejected and counted: a level that is not finite or outside
   [-margin, h_max + margin]; a flow that is not finite or outside [q_min, q_max]. A sample
   whose level is rejected or missing is still predicted with its flow (no correction, no
@@ -47,6 +50,7 @@ class SamplePairing:
         self.pending_flow: float | None = None  # applied flow received since the last measurement
         self.last_flow: float | None = None  # the flow the filters were last propagated with
         self.waiting: tuple[float, float] | None = None  # (level, the caller's time it arrived)
+        self.overdue = False  # expire() found the waiting level past its wait once
         self.measurements = 0
         self.rejected_measurements = 0
         self.rejected_flows = 0
@@ -82,13 +86,16 @@ class SamplePairing:
             if self.waiting is not None:
                 self.superseded_measurements += 1
                 problem = "more than one measured level per applied flow: kept only the newest"
-            self.waiting = (y, now)
+            self.waiting, self.overdue = (y, now), False
             return PairingResult(problem=problem)
         return PairingResult(self._update(y))
 
     def expire(self, now: float, wait: float) -> PairingResult:
         """A level that has waited ``wait`` [s] for its flow by ``now`` is used without it."""
         if self.waiting is None or now - self.waiting[1] < wait:
+            return PairingResult()
+        if not self.overdue:  # once more first: messages already received go first (module docstring)
+            self.overdue = True
             return PairingResult()
         y, _ = self.waiting
         self.waiting = None

@@ -50,11 +50,12 @@ class RecedingHorizonController(ABC):
         if self._last_plan is not None and self._last_plan.size > 1:
             plan = np.append(self._last_plan[1:], self._last_plan[-1])
             status = "fallback: shifted previous plan"
-        else:
+            self._last_plan = plan
+        else:  # no plan to shift: hold, and keep having none (a held input is no plan of this controller's)
             plan = np.full(self.N, u_prev)
             status = "fallback: hold previous input"
+            self._last_plan = None
         self._reset_solver()
-        self._last_plan = plan
         plan = np.array([safe_input(float(u), u_prev, self.params, self.settings) if k == 0 else float(u)
                          for k, u in enumerate(plan)])
         return self._result(

@@ -14,7 +14,7 @@ soon as the estimate arrives (at most ``estimate_wait`` wall seconds later, else
 with the last one). ``mode`` (nmpc | lmpc) switches at run time,
 bumplessly: the new controller starts from the applied input under the same rate
 limit. Fallbacks, reported on /diagnostics: a failed solve applies the shifted
-previous plan (at most N samples), then the other controller, then holds the
+previous plan (its remaining N - 1 moves), then the other controller, then holds the
 input. A stale estimate (older than ``estimate_timeout``) or none moves the
 input, rate-limited, to the open-loop flow that holds the reference
 (k_v*sqrt(r) - d), and reports ERROR.

@@ -43,7 +43,12 @@ multipliers that make the Lagrangian stationary there (:func:`_adjoint_guess`);
 then the same point with the cost's multipliers. Success is decided on the
 returned point: constraint violation, Lagrangian gradient and complementarity all
 within 10x ``nmpc.tolerance``. CasADi's generated SQP does not count its
-iterations: ``MPCSolution.iterations`` is -1 for sqp. No solver prints anything. ``sqp`` serves horizons up to
+iterations: ``MPCSolution.iterations`` is -1 for sqp. Where the SQP fails from every
+start (a handful of nearly empty tanks with a strong negative disturbance estimate,
+whose optimal plans drive the design model's level below zero: the QP's steps vanish
+while the multipliers are still wrong), IPOPT solves the same NLP from the cold start
+within the rest of the time budget (``solver_status`` says so), and its solution
+warm-starts the next sample's SQP. No solver prints anything. ``sqp`` serves horizons up to
 :data:`SQP_MAX_HORIZON`; longer ones are served by ``fatrop``.
 ``fatrop``: structure-exploiting interior point (Riccati recursion, cost linear in
 N) on the NLP in optimal-control form (stage k holds the controls (v_k, s_{k+1})
@@ -67,7 +72,7 @@ import functools
 import math
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from types import SimpleNamespace
 from typing import Any
 
@@ -101,6 +106,8 @@ LIMIT_FIELDS = ("dq_min", "dq_max", "h_min", "h_max")
 KKT_FACTOR = 10.0
 #: Distance (scaled input) within which the cold start counts an input bound or rate row active.
 ACTIVE_TOLERANCE = 1e-12
+#: Iteration limit of the IPOPT rescue of a failed sqp solve (its wall time is limited too).
+RESCUE_MAX_ITERATIONS = 200
 #: Iteration limit of each QP of the SQP (qrqp cycles on some degenerate QPs; the
 #: SQP recovers from a QP cut off after this many iterations).
 QP_MAX_ITERATIONS = 50
@@ -496,6 +503,10 @@ class NMPC(RecedingHorizonController):
         self._compiled: CompiledFunction | None = None
         if self.solver_name != "sqp":
             return
+        # The rescue of a solve that the SQP cannot finish from any start (module docstring).
+        self._rescue = ca.nlpsol("nmpc_rescue", PLUGINS["ipopt"], self._form.nlp,
+                                 _solver_options("ipopt", self.settings, RESCUE_MAX_ITERATIONS,
+                                                 BUDGET_FILL * self.time_budget))
         function = _sqp_function(self._form, self._nlpsol, KKT_FACTOR * self.settings.nmpc_tol)
         self._fn = _InProcess(function)
         self._fn.inputs[0][:] = self._p
@@ -618,10 +629,17 @@ class NMPC(RecedingHorizonController):
             ok = flag == 0 and fn.outputs[5][0] == 1.0
             if ok or time.perf_counter() > deadline:
                 break
-        solve_time = time.perf_counter() - start
         w_opt, f_opt, lam_x_opt, lam_g_opt, kkt, _, inputs, levels = fn.outputs
         self._cold = not ok
         where = "compiled" if isinstance(fn, CompiledFunction) else "in-process"
+        if not ok:
+            rescued = self._solve_nlpsol(x0, u_prev, solver=self._rescue, cold=True)
+            if rescued.success:  # the next sample warm-starts the SQP from IPOPT's solution
+                w[:], lam_x[:], lam_g[:] = self._warm["x"], self._warm["lam_x"], self._warm["lam_g"]
+                self._cold = False
+                return replace(rescued, solver_status=f"converged (ipopt rescue of the {where} sqp)",
+                               solve_time=time.perf_counter() - start)
+        solve_time = time.perf_counter() - start
         if not ok:
             status = (f"not converged ({where} sqp): violation {kkt[0]:.2g}, gradient {kkt[1]:.2g}, "
                       f"complementarity {kkt[2]:.2g}")
@@ -632,9 +650,10 @@ class NMPC(RecedingHorizonController):
                             solver_status=f"converged ({where} sqp)", iterations=-1, cost=float(f_opt[0]),
                             solve_time=solve_time)
 
-    def _solve_nlpsol(self, x0: float, u_prev: float) -> MPCSolution:
-        form = self._form
-        if self._cold or self._warm is None:
+    def _solve_nlpsol(self, x0: float, u_prev: float, solver: ca.Function | None = None,
+                      cold: bool = False) -> MPCSolution:
+        form, nlpsol = self._form, solver or self._nlpsol
+        if cold or self._cold or self._warm is None:
             w0, lam_x0, lam_g0 = (np.asarray(v, dtype=float).ravel() for v in form.guess(self._p)[:3])
         else:
             w0, lam_x0, lam_g0 = (np.concatenate((v[b:], v[-b:])) for v, b in
@@ -642,14 +661,14 @@ class NMPC(RecedingHorizonController):
                                    (self._warm["lam_g"], form.rows)))
         start = time.perf_counter()
         try:
-            sol = self._nlpsol(x0=w0, lam_x0=lam_x0, lam_g0=lam_g0, p=self._p, lbx=form.lbw, ubx=form.ubw,
-                               lbg=self._bounds_g[0], ubg=self._bounds_g[1])
+            sol = nlpsol(x0=w0, lam_x0=lam_x0, lam_g0=lam_g0, p=self._p, lbx=form.lbw, ubx=form.ubw,
+                         lbg=self._bounds_g[0], ubg=self._bounds_g[1])
             error = ""
         except RuntimeError as exc:  # e.g. an evaluation error raised inside CasADi
             sol, error = None, f"exception: {exc}"
         solve_time = time.perf_counter() - start
         try:
-            stats = self._nlpsol.stats()
+            stats = nlpsol.stats()
         except RuntimeError:  # CasADi cannot report a status it never set
             stats = {}
         info = dict(solver_status=str(stats.get("return_status", error or "no status")),

@@ -11,7 +11,7 @@ Per sample t, with the latest state estimate (its age [s]) and the reference pro
 3. No reference: hold u_{-1} (rate-limited, bounded). Severity WARN.
 4. Else solve the active controller of ``mode`` with its design model's estimate and the
    preview r_k = r(t + k*T_s). The **fallback chain** when it fails: its own shifted previous
-   plan (base class), for at most N consecutive failures; then the other modes' controllers
+   plan (base class), its remaining N - 1 moves; then the other modes' controllers
    (each with its own design model's estimate); then hold u_{-1}. Severity OK when the first solve succeeded, else WARN.
 
 A mode switch is bumpless: the new controller starts cold from the applied input under
