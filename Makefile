@@ -48,7 +48,7 @@ bench: setup
 
 SOAK_HOURS ?= 24
 soak: setup
-	TANK_SOAK_HOURS=$(SOAK_HOURS) $(PY) -m pytest -q -s tests/test_reliability_soak.py $(PYTEST_ARGS)
+	TANK_SOAK_HOURS=$(SOAK_HOURS) $(PY) -m pytest -q -s -m slow tests/test_reliability_soak.py $(PYTEST_ARGS)
 
 clean:
 	rm -rf build/ install/ log/ results/

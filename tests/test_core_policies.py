@@ -148,6 +148,21 @@ def test_a_controller_that_never_solved_has_no_plan_to_shift():
         u = d.u
 
 
+def test_new_settings_keep_the_plan_for_the_fallback_unless_the_horizon_changes():
+    """configure() rebuilds the controllers; with the same N each continues its predecessor's
+    plan, so a solver made to fail by the new settings still has the plan to shift."""
+    sup = supervisor("lmpc")
+    first = sup.step(0.0, estimate(0.6, 0.0, 0.6, 0.0, flow=0.05))
+    assert first.solution.status == "optimal"
+    plan = sup.controllers["lmpc"].plan.copy()
+    sup.configure(MPC.replace(lmpc_max_iter=1))
+    assert np.array_equal(sup.controllers["lmpc"].plan, plan)
+    d = sup.step(T_S, estimate(0.6, 0.0, 0.6, 0.0, flow=first.u))
+    assert d.solution.status == "fallback: shifted previous plan" and d.u == clip(plan[1], first.u)
+    sup.configure(MPC.replace(N=N + 1, lmpc_max_iter=1))
+    assert sup.controllers["lmpc"].plan is None
+
+
 def test_stale_estimate_moves_rate_limited_to_the_flow_that_holds_the_reference():
     sup = supervisor("nmpc", reference=1.6)
     stale = estimate(0.5, d_nl=0.004, d_lin=-0.02, flow=0.05)

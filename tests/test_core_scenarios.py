@@ -342,5 +342,8 @@ def test_estimator_method_from_the_command_line_else_the_estimator_files(tmp_pat
         args = run.build_parser().parse_args(argv)
         config = load_configuration(args)
         assert config.estimator == method, argv
-        assert run.run_parameters(args, config, None)['/**/estimator']['ros__parameters'] == {'estimator.method': method}
+        estimator = run.run_parameters(args, config, None)['/**/estimator']['ros__parameters']
+        assert estimator['estimator.method'] == method
+        # in lockstep no wall-clock wait of the estimator runs out before the loop's own patience
+        assert estimator.get('input_wait') == (run.LOCKSTEP_PATIENCE if args.clock == 'lockstep' else None)
     assert configuration('--params-file', str(mhe_file)).mhe.window == 6

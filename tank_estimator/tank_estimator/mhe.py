@@ -42,15 +42,12 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from collections.abc import Mapping
-from typing import Any
 
 import casadi as ca
 import numpy as np
 
 from tank_estimator.filters import EstimatorTuning, ExtendedKalmanFilter
 from tank_plant.model import DESIGN_LEVEL_FLOOR, TankParameters, euler_step
-from tank_plant.params import require
 from tank_plant.table import SettingsTable, setting
 
 ARRIVAL_COSTS = ("filter", "smoothed")
@@ -80,12 +77,6 @@ class MHESettings(SettingsTable):
 
     def __post_init__(self) -> None:
         self.check_table()
-
-    @classmethod
-    def from_mapping(cls, values: Mapping[str, Any], source: str = "parameters") -> "MHESettings":
-        """From flattened parameter names; a name that is missing keeps its default."""
-        table = cls.table()
-        return cls(**{attr: require(values, s.name, s.kind, source) for attr, s in table.items() if s.name in values})
 
     def disturbance_bound(self, params: TankParameters) -> float:
         """d_max [m^3/s]: the given one, else q_max."""

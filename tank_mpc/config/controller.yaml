@@ -16,9 +16,10 @@
       level_slack_weight_linear: 1000.0     # rho_1 [1/m]
       level_slack_weight_quadratic: 100.0   # rho_2 [1/m^2]
     nmpc:
-      solver: sqp                     # sqp (SQP + qpOASES, N <= 20) | fatrop (long horizons) | ipopt; read-only
-      max_iterations: 100
+      solver: sqp                     # sqp (compiled SQP, N <= 40) | fatrop (long horizons) | ipopt; read-only
+      max_iterations: 100             # capped so that a solve fits the time budget
       tolerance: 1.0e-10
+      time_budget: 0.0                # longest a solve may take [s]; 0: sample_time/2
     lmpc:
       max_iterations: 20000
       tolerance: 1.0e-6               # ADMM tolerance; the solution is then polished (exact active set)

@@ -37,6 +37,17 @@ class RecedingHorizonController(ABC):
         self._last_plan = solution.inputs
         return solution
 
+    @property
+    def plan(self) -> np.ndarray | None:
+        """The inputs u_0..u_{N-1} [m^3/s] of the last sample's plan (solved or shifted), or None."""
+        return self._last_plan
+
+    def continue_plan(self, plan: np.ndarray | None) -> None:
+        """Take over ``plan``, the plan of a controller that this one replaces (new settings,
+        same horizon), as the previous plan of its fallback."""
+        if plan is not None and plan.shape == (self.N,):
+            self._last_plan = np.array(plan, dtype=float)
+
     def reset(self) -> None:
         """Forget the warm start and the previous plan."""
         self._last_plan = None

@@ -37,9 +37,9 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from tank_mpc.nmpc import SOLVERS
+from tank_mpc.nmpc import SOLVERS, SQP_MAX_HORIZON
 from tank_mpc.reference import ReferenceProfile
-from tank_mpc.settings import SETTING_NAMES, MPCSettings
+from tank_mpc.settings import MPCSettings
 from tank_mpc.supervisor import ERROR, OK, WARN, ControllerSupervisor, Decision
 from tank_plant.estimate import StateEstimate, finite_float
 from tank_plant.modes import MODES
@@ -67,25 +67,15 @@ REFERENCE_STATUS_PERIOD = 0.05
 #: Severity of a decision -> diagnostic level.
 LEVELS = {OK: DiagnosticStatus.OK, WARN: DiagnosticStatus.WARN, ERROR: DiagnosticStatus.ERROR}
 
-_DESCRIPTIONS = {
-    "N": "prediction horizon N [samples]", "Q_x": "tracking weight Q_x [1/m^2]",
-    "Q_u": "input-rate weight Q_u [1/(m^3/s)^2]", "dq_min": "lower input-rate bound [m^3/s per sample]",
-    "dq_max": "upper input-rate bound [m^3/s per sample]", "h_min": "lower level bound [m]",
-    "h_max": "upper level bound [m] (<= tank.height)", "rho_1": "linear weight of the level slack [1/m]",
-    "rho_2": "quadratic weight of the level slack [1/m^2]", "nmpc_max_iter": "NMPC iteration limit",
-    "nmpc_tol": "NMPC tolerance", "lmpc_max_iter": "LMPC (OSQP) iteration limit",
-    "lmpc_tol": "LMPC (OSQP) tolerance, before polishing",
-}
-_RANGES = {"N": (1, 1000), "nmpc_max_iter": (1, 100000), "lmpc_max_iter": (1, 10**7), "nmpc_tol": (1e-14, 0.5),
-           "lmpc_tol": (1e-14, 0.5), "Q_x": (0.0, None), "Q_u": (0.0, None), "rho_1": (0.0, None),
-           "rho_2": (0.0, None), "h_min": (0.0, None), "h_max": (0.0, None)}
-
 CONTROLLER_SPECS = [
-    Setting("mode", "controller: nmpc | lmpc (switchable at run time)", choices=MODES, kind=str),
-    Setting("nmpc.solver", "NMPC solver: sqp (SQP + qpOASES, fastest for N <= 20) | fatrop (structure-exploiting, for long horizons) | ipopt", read_only=True, choices=SOLVERS, kind=str),
-    Setting("estimate_timeout", "an estimate older than this is stale [s]", minimum=1e-3),
-    Setting("estimate_wait", "wall seconds a sample waits for its estimate", minimum=0.0, maximum=60.0),
-] + [Setting(name, _DESCRIPTIONS[attr], minimum=_RANGES.get(attr, (None, None))[0], maximum=_RANGES.get(attr, (None, None))[1]) for attr, (name, _) in SETTING_NAMES.items()]
+    Setting("mode", "controller: " + " | ".join(MODES) + " (switchable at run time)", choices=MODES, kind=str),
+    Setting("nmpc.solver", f"NMPC solver: sqp (compiled SQP, mpc.horizon <= {SQP_MAX_HORIZON}; longer horizons "
+            "are served by fatrop) | fatrop (structure-exploiting interior point, long horizons) | ipopt",
+            read_only=True, choices=SOLVERS, kind=str),
+    Setting("estimate_timeout", "an estimate older than this is stale", "s", minimum=1e-3),
+    Setting("estimate_wait", "wall seconds a sample waits for its estimate", "s", minimum=0.0, maximum=60.0),
+    *MPCSettings.table().values(),
+]
 
 
 class ControllerNode(Node):

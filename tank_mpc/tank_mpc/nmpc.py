@@ -47,7 +47,8 @@ iterations: ``MPCSolution.iterations`` is -1 for sqp. Where the SQP fails from e
 start (a handful of nearly empty tanks with a strong negative disturbance estimate,
 whose optimal plans drive the design model's level below zero: the QP's steps vanish
 while the multipliers are still wrong), IPOPT solves the same NLP from the cold start
-within the rest of the time budget (``solver_status`` says so), and its solution
+within the rest of the time budget and the same iteration limit (``solver_status``
+says so), and its solution
 warm-starts the next sample's SQP. No solver prints anything. ``sqp`` serves horizons up to
 :data:`SQP_MAX_HORIZON`; longer ones are served by ``fatrop``.
 ``fatrop``: structure-exploiting interior point (Riccati recursion, cost linear in
@@ -106,8 +107,6 @@ LIMIT_FIELDS = ("dq_min", "dq_max", "h_min", "h_max")
 KKT_FACTOR = 10.0
 #: Distance (scaled input) within which the cold start counts an input bound or rate row active.
 ACTIVE_TOLERANCE = 1e-12
-#: Iteration limit of the IPOPT rescue of a failed sqp solve (its wall time is limited too).
-RESCUE_MAX_ITERATIONS = 200
 #: Iteration limit of each QP of the SQP (qrqp cycles on some degenerate QPs; the
 #: SQP recovers from a QP cut off after this many iterations).
 QP_MAX_ITERATIONS = 50
@@ -505,7 +504,7 @@ class NMPC(RecedingHorizonController):
             return
         # The rescue of a solve that the SQP cannot finish from any start (module docstring).
         self._rescue = ca.nlpsol("nmpc_rescue", PLUGINS["ipopt"], self._form.nlp,
-                                 _solver_options("ipopt", self.settings, RESCUE_MAX_ITERATIONS,
+                                 _solver_options("ipopt", self.settings, self.max_iterations,
                                                  BUDGET_FILL * self.time_budget))
         function = _sqp_function(self._form, self._nlpsol, KKT_FACTOR * self.settings.nmpc_tol)
         self._fn = _InProcess(function)

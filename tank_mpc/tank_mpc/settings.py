@@ -21,77 +21,55 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
 from tank_plant.model import TankParameters
-from tank_plant.params import load_config, require
-
-SETTING_NAMES = {
-    "N": ("mpc.horizon", int),
-    "Q_x": ("mpc.weight_tracking", float),
-    "Q_u": ("mpc.weight_input_rate", float),
-    "dq_min": ("mpc.input_rate_min", float),
-    "dq_max": ("mpc.input_rate_max", float),
-    "h_min": ("mpc.level_min", float),
-    "h_max": ("mpc.level_max", float),
-    "rho_1": ("mpc.level_slack_weight_linear", float),
-    "rho_2": ("mpc.level_slack_weight_quadratic", float),
-    "nmpc_max_iter": ("nmpc.max_iterations", int),
-    "nmpc_tol": ("nmpc.tolerance", float),
-    "lmpc_max_iter": ("lmpc.max_iterations", int),
-    "lmpc_tol": ("lmpc.tolerance", float),
-}
-#: Settings that parameter files and nodes may leave out (the default applies).
-OPTIONAL_SETTING_NAMES = {
-    "nmpc_time_budget": ("nmpc.time_budget", float),
-}
+from tank_plant.params import load_config
+from tank_plant.table import SettingsTable, setting
 
 #: Tolerance with which a returned input may touch its bounds before it is clipped [m^3/s].
 BOUND_TOLERANCE = 1e-9
+#: Tolerances of the solvers lie in [TOLERANCE_MIN, TOLERANCE_MAX].
+TOLERANCE_MIN, TOLERANCE_MAX = 1e-14, 0.5
 
 
 @dataclass(frozen=True)
-class MPCSettings:
-    """Horizon ``N``, weights ``Q_x`` [1/m^2], ``Q_u`` [1/(m^3/s)^2], rate bounds
-    ``dq_min``, ``dq_max`` [m^3/s per sample], level bounds ``h_min``, ``h_max``
-    [m], soft-constraint weights ``rho_1`` [1/m], ``rho_2`` [1/m^2], and solver
-    limits. Input bounds q_min, q_max come from :class:`TankParameters`.
+class MPCSettings(SettingsTable):
+    """The controllers' settings, one :class:`~tank_plant.table.Setting` per field (ROS name,
+    meaning, unit, range: the table from which the controller node's descriptors and the
+    checks come). Input bounds q_min, q_max come from :class:`TankParameters`.
 
-    ``nmpc_time_budget`` [s] (``nmpc.time_budget``, optional): the longest an NMPC
-    solve may take; a solve that cannot finish in it is cut off and the fallback
-    applies (see :class:`tank_mpc.nmpc.NMPC`). None (the default) means T_s/2
-    (:meth:`time_budget`).
+    ``nmpc_time_budget`` [s] (``nmpc.time_budget``): the longest an NMPC solve may take; a
+    solve that cannot finish in it is cut off and the fallback applies (see
+    :class:`tank_mpc.nmpc.NMPC`); 0 (the default) means T_s/2 (:meth:`time_budget`).
     """
 
-    N: int
-    Q_x: float
-    Q_u: float
-    dq_min: float
-    dq_max: float
-    h_min: float
-    h_max: float
-    rho_1: float
-    rho_2: float
-    nmpc_max_iter: int
-    nmpc_tol: float
-    lmpc_max_iter: int
-    lmpc_tol: float
-    nmpc_time_budget: float | None = None
+    N: int = setting("mpc.horizon", "prediction horizon N", "samples", kind=int, minimum=1, maximum=1000)
+    Q_x: float = setting("mpc.weight_tracking", "tracking weight Q_x", "1/m^2", minimum=0.0)
+    Q_u: float = setting("mpc.weight_input_rate", "input-rate weight Q_u", "1/(m^3/s)^2", minimum=0.0)
+    dq_min: float = setting("mpc.input_rate_min", "lower input-rate bound dq_min", "m^3/s per sample")
+    dq_max: float = setting("mpc.input_rate_max", "upper input-rate bound dq_max", "m^3/s per sample")
+    h_min: float = setting("mpc.level_min", "lower level bound h_min", "m", minimum=0.0)
+    h_max: float = setting("mpc.level_max", "upper level bound h_max (<= tank.height)", "m", minimum=0.0)
+    rho_1: float = setting("mpc.level_slack_weight_linear", "linear weight rho_1 of the level slack", "1/m",
+                           minimum=0.0)
+    rho_2: float = setting("mpc.level_slack_weight_quadratic", "quadratic weight rho_2 of the level slack",
+                           "1/m^2", minimum=0.0)
+    nmpc_max_iter: int = setting("nmpc.max_iterations", "NMPC iteration limit (capped by the time budget)",
+                                 kind=int, minimum=1, maximum=100_000)
+    nmpc_tol: float = setting("nmpc.tolerance", "NMPC tolerance of the KKT residuals", minimum=TOLERANCE_MIN,
+                              maximum=TOLERANCE_MAX)
+    lmpc_max_iter: int = setting("lmpc.max_iterations", "LMPC and LTV-MPC (OSQP) iteration limit", kind=int,
+                                 minimum=1, maximum=10_000_000)
+    lmpc_tol: float = setting("lmpc.tolerance", "LMPC and LTV-MPC (OSQP) tolerance, before polishing",
+                              minimum=TOLERANCE_MIN, maximum=TOLERANCE_MAX)
+    nmpc_time_budget: float = setting("nmpc.time_budget", "longest an NMPC solve may take; 0: sample_time/2",
+                                      "s", minimum=0.0, default=0.0)
 
     def __post_init__(self) -> None:
-        for attr, (name, kind) in SETTING_NAMES.items():
-            value = getattr(self, attr)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ValueError(f"{name} must be a finite number, got {value!r}")
-            if kind is int and int(value) != value:
-                raise ValueError(f"{name} must be an integer, got {value!r}")
-        if not 1 <= self.N <= 1000:
-            raise ValueError(f"mpc.horizon must lie in [1, 1000], got {self.N}")
-        for attr in ("Q_x", "Q_u", "rho_1", "rho_2"):
-            if getattr(self, attr) < 0.0:
-                raise ValueError(f"{SETTING_NAMES[attr][0]} must be >= 0, got {getattr(self, attr)}")
+        self.check_table()
         if self.Q_x == 0.0 and self.Q_u == 0.0:
             raise ValueError("mpc.weight_tracking and mpc.weight_input_rate cannot both be 0")
         if not self.dq_min <= 0.0 <= self.dq_max or self.dq_min == self.dq_max:
@@ -99,48 +77,20 @@ class MPCSettings:
                 f"mpc.input_rate_min <= 0 <= mpc.input_rate_max with min < max is required "
                 f"(holding the input must be allowed), got [{self.dq_min}, {self.dq_max}]"
             )
-        if not 0.0 <= self.h_min < self.h_max:
+        if not self.h_min < self.h_max:
             raise ValueError(f"0 <= mpc.level_min < mpc.level_max is required, got [{self.h_min}, {self.h_max}]")
-        for attr in ("nmpc_max_iter", "lmpc_max_iter"):
-            if getattr(self, attr) < 1:
-                raise ValueError(f"{SETTING_NAMES[attr][0]} must be >= 1, got {getattr(self, attr)}")
-        for attr in ("nmpc_tol", "lmpc_tol"):
-            if not 0.0 < getattr(self, attr) < 1.0:
-                raise ValueError(f"{SETTING_NAMES[attr][0]} must lie in (0, 1), got {getattr(self, attr)}")
-        budget = self.nmpc_time_budget
-        if budget is not None and (isinstance(budget, bool) or not isinstance(budget, (int, float))
-                                   or not math.isfinite(budget) or budget <= 0.0):
-            raise ValueError(f"nmpc.time_budget must be a finite number > 0 [s], got {budget!r}")
 
     def check_against(self, params: TankParameters) -> None:
         """Rules that involve the tank: the level bounds lie inside the tank, the
         NMPC's time budget within one sample."""
         if self.h_max > params.h_max:
             raise ValueError(f"mpc.level_max ({self.h_max}) must be <= tank.height ({params.h_max})")
-        if self.nmpc_time_budget is not None and self.nmpc_time_budget > params.T_s:
+        if self.nmpc_time_budget > params.T_s:
             raise ValueError(f"nmpc.time_budget ({self.nmpc_time_budget} s) must be <= sample_time ({params.T_s} s)")
 
     def time_budget(self, params: TankParameters) -> float:
-        """The NMPC's time budget [s]: ``nmpc_time_budget``, by default T_s/2."""
-        return params.T_s / 2.0 if self.nmpc_time_budget is None else float(self.nmpc_time_budget)
-
-    @classmethod
-    def from_mapping(cls, values: Mapping[str, Any], source: str = "parameters") -> "MPCSettings":
-        fields = {attr: require(values, name, kind, source) for attr, (name, kind) in SETTING_NAMES.items()}
-        fields.update({attr: require(values, name, kind, source)
-                       for attr, (name, kind) in OPTIONAL_SETTING_NAMES.items() if name in values})
-        return cls(**fields)
-
-    def to_mapping(self) -> dict[str, Any]:
-        values = {name: getattr(self, attr) for attr, (name, _) in SETTING_NAMES.items()}
-        values.update({name: getattr(self, attr) for attr, (name, _) in OPTIONAL_SETTING_NAMES.items()
-                       if getattr(self, attr) is not None})
-        return values
-
-    def replace(self, **changes: Any) -> "MPCSettings":
-        values = {attr: getattr(self, attr) for attr in (*SETTING_NAMES, *OPTIONAL_SETTING_NAMES)}
-        values.update(changes)
-        return MPCSettings(**values)
+        """The NMPC's time budget [s]: ``nmpc_time_budget``, by default (0) T_s/2."""
+        return params.T_s / 2.0 if self.nmpc_time_budget == 0.0 else float(self.nmpc_time_budget)
 
 
 def load_mpc_settings(*paths: str | os.PathLike[str]) -> MPCSettings:

@@ -70,10 +70,13 @@ class ControllerSupervisor:
 
     # -- configuration ----------------------------------------------------------------
     def configure(self, settings: MPCSettings) -> None:
-        """New settings: both controllers rebuilt (ValueError/RuntimeError leaves all as it was)."""
+        """New settings: the controllers rebuilt (ValueError/RuntimeError leaves all as it was),
+        each continuing the plan of the one it replaces (for its fallback) if N is unchanged."""
         settings.check_against(self.params)
         if settings != self.settings:
             controllers = make_controllers(self.params, settings, self.nmpc_solver)
+            for mode, controller in controllers.items():
+                controller.continue_plan(self.controllers[mode].plan)
             self.settings, self.controllers = settings, controllers
 
     def switch(self, mode: str) -> str:

@@ -87,8 +87,12 @@ class SettingsTable:
 
     @classmethod
     def from_mapping(cls: type[T], values: Mapping[str, Any], source: str = "parameters") -> T:
-        """From flattened ROS parameter names; a missing or mistyped entry names the parameter."""
-        return cls(**{attr: require(values, s.name, s.kind, source) for attr, s in cls.table().items()})
+        """From flattened ROS parameter names; a mistyped entry, or a missing one without a
+        default, names the parameter. A missing one with a default keeps the default."""
+        optional = {f.name for f in dataclasses.fields(cls)
+                    if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING}
+        return cls(**{attr: require(values, s.name, s.kind, source) for attr, s in cls.table().items()
+                      if s.name in values or attr not in optional})
 
     def to_mapping(self) -> dict[str, Any]:
         """The flattened ROS parameter names and values."""
