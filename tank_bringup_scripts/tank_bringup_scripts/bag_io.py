@@ -42,7 +42,7 @@ import struct
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import yaml
@@ -53,7 +53,9 @@ from mcap.writer import CompressionType, Writer as McapWriter
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
-from tank_bringup_scripts.closed_loop import ClosedLoopResult
+
+if TYPE_CHECKING:  # the recorder needs none of the closed loop (solvers, integrator) at start-up
+    from tank_bringup_scripts.closed_loop import ClosedLoopResult
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 #: The ROS distribution whose message definitions (TYPESTORE) the bags carry.
@@ -218,7 +220,7 @@ def message_counts(bag: str | Path) -> dict[str, tuple[str, int]]:
         return {c.topic: (c.msgtype, c.msgcount) for c in reader.connections}
 
 
-def read_closed_loop(bag: str | Path, namespace: str, sample_time: float) -> ClosedLoopResult:
+def read_closed_loop(bag: str | Path, namespace: str, sample_time: float) -> "ClosedLoopResult":
     """The samples of a run in the columns of the offline closed loop: the controller's
     per-sample status joined with the plant's (true level) on the sample k = t/T_s (in
     lockstep the controller solves at t_k exactly; accelerated, up to a /clock step later)."""
@@ -233,6 +235,8 @@ def read_closed_loop(bag: str | Path, namespace: str, sample_time: float) -> Clo
 
     def column(key: str) -> np.ndarray:
         return np.array([float(s[key]) for s in samples])
+
+    from tank_bringup_scripts.closed_loop import ClosedLoopResult
 
     return ClosedLoopResult(
         mode=samples[0]["mode"], t=np.array([sample(s["t_s"]) * sample_time for s in samples]),

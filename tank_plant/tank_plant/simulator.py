@@ -22,7 +22,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.integrate import solve_ivp
 
 from tank_plant.model import TankParameters, level_rate
 
@@ -95,6 +94,11 @@ class TankSimulator:
             raise ValueError(f"initial level must lie in [0, h_max] = [0, {params.h_max}] m, got {h0}")
         if not math.isfinite(noise_std) or noise_std < 0.0:
             raise ValueError(f"noise_std must be a finite number >= 0, got {noise_std}")
+        # scipy's integrators load with the first simulator, not with this module: the
+        # scripts and nodes that only read scenarios and disturbance profiles start faster.
+        from scipy.integrate import solve_ivp
+
+        self._solve_ivp = solve_ivp
         self.params = params
         self.integrator = integrator
         self.noise_std = float(noise_std)
@@ -154,7 +158,7 @@ class TankSimulator:
 
         empty.terminal, empty.direction = True, -1
         full.terminal, full.direction = True, 1
-        sol = solve_ivp(
+        sol = self._solve_ivp(
             rhs, (t, t_end), [self.h], method=self.integrator.method,
             rtol=self.integrator.rtol, atol=self.integrator.atol, events=(empty, full),
         )
