@@ -8,6 +8,12 @@ and cached before anything is timed):
   the first pass reproduces the closed loop's inputs, checked);
 * ``random_cold``: ``n_random`` random states, ``reset()`` before each solve;
 * ``random_warm``: the same states solved in order without reset.
+
+Every mode of :data:`tank_plant.modes.MODES` by default (nmpc, lmpc, ltv); the LTV's
+median times are also stated as ratios to the LMPC's (``results['ltv_over_lmpc']``),
+and the NMPC's IPOPT rescues (a solve the SQP could not finish from any start) are
+counted per problem set (``ipopt_rescues`` of its ``.wall`` figures). The LTV solves an
+approximation of the NMPC's problem, so it has no reference in the accuracy step.
 """
 from __future__ import annotations
 
@@ -19,17 +25,19 @@ from typing import Any, Callable
 import numpy as np
 
 from bench.dompc_reference import DoMpcNMPC
-from bench.estimators import estimator_figures
+from bench.estimators import estimation_comparison, estimator_figures
 from bench.problems import Problem, closed_loop_problems, random_problems
 from bench.reference import deviation, lmpc_reference, nmpc_reference, reference_record
 from bench.scaling import scaling_figures
-from bench.timing import SolveRecord, repeat_sequence, solve_sequence, stdout_lines, summary
-from tank_bringup_scripts.closed_loop import MODES, ClosedLoopResult, make_controller
+from bench.timing import SolveRecord, median_ratios, repeat_sequence, solve_sequence, stdout_lines, summary
+from tank_bringup_scripts.closed_loop import ClosedLoopResult
 from tank_bringup_scripts.scenario import Scenario
 from tank_estimator.filters import EstimatorTuning
+from tank_mpc.controllers import make_controller
 from tank_mpc.nmpc import NMPC
 from tank_mpc.settings import MPCSettings
 from tank_plant.model import TankParameters
+from tank_plant.modes import MODES
 
 WALL = "perf_counter around controller.solve()"
 SOLVER = "MPCSolution.solve_time (solver call only)"
@@ -71,7 +79,9 @@ def _describe(problem_set: str, ctx: Context) -> str:
 
 def _record_figures(ctx: Context, mode: str, problem_set: str, record: SolveRecord) -> None:
     problems = _describe(problem_set, ctx)
-    ctx.figure(f"{mode}.{problem_set}.wall", record.wall, method=WALL, problems=problems, failures=record.failures)
+    rescues = {"ipopt_rescues": record.rescues} if mode == "nmpc" else {}
+    ctx.figure(f"{mode}.{problem_set}.wall", record.wall, method=WALL, problems=problems, failures=record.failures,
+               **rescues)
     ctx.figure(f"{mode}.{problem_set}.solver", record.solver, method=SOLVER, problems=problems)
 
 
@@ -109,11 +119,15 @@ def measure_controllers(ctx: Context) -> None:
             _record_figures(ctx, mode, problem_set, record)
         replay = np.abs(np.asarray(records["closed_loop"].u0[:len(problems)]) - result.inlet_flow).max()
         ctx.results["figures"][f"{mode}.closed_loop.wall"]["replay_max_deviation_m3s"] = float(replay)
+    if {"ltv", "lmpc"} <= set(ctx.modes):
+        ctx.results["ltv_over_lmpc"] = {problem_set: median_ratios(ctx.records["ltv"][problem_set],
+                                                                   ctx.records["lmpc"][problem_set])
+                                        for problem_set in ctx.records["ltv"]}
 
 
 def measure_accuracy(ctx: Context) -> None:
     """First moves of the controllers against their tightly converged references."""
-    for mode in ctx.modes:
+    for mode in (m for m in ctx.modes if m in REFERENCES):  # the LTV solves an approximation: no reference
         reference = REFERENCES[mode](ctx.params, ctx.settings)
         by_problems: dict[int, SolveRecord] = {}
         for problem_set, problems in ctx.problems[mode].items():
@@ -166,9 +180,10 @@ def measure_dompc(ctx: Context) -> None:
 
 
 def measure_estimators(ctx: Context) -> None:
-    if set(ctx.modes) != set(MODES):
-        return  # the filters are fed both controllers' closed loops
+    """The filters' update times on the closed loops measured (step ``controllers``), and
+    the EKF against the MHE on the library scenarios (:mod:`bench.estimators`)."""
     ctx.results["figures"].update(estimator_figures(ctx.closed_loop, ctx.params, ctx.tuning, ctx.runs))
+    ctx.results["estimation"] = estimation_comparison()
 
 
 def measure_scaling(ctx: Context) -> None:

@@ -10,27 +10,38 @@ from dataclasses import dataclass
 from importlib import metadata
 from typing import Any, Callable
 
+from bench.estimators import MHE_RMSE_FACTOR
+from tank_plant.modes import MODES
+
 #: Problem set that the targets are stated for (the operating case); the others are reported too.
 PRIMARY_SET = "closed_loop"
 #: The offline step (bench.run --steps) that measures each section of the results.
-STEP_OF = {"figures": "controllers", "solve_stdout": "controllers", "accuracy": "accuracy", "ratios": "dompc"}
+STEP_OF = {"figures": "controllers", "solve_stdout": "controllers", "ltv_over_lmpc": "controllers",
+           "accuracy": "accuracy", "ratios": "dompc", "estimation": "estimators"}
 MS = 1e3
+#: Issue 10: the LTV's median solve "near the LMPC's", taken as at most this multiple.
+LTV_RATIO_TARGET = 2.0
 
 
 @dataclass(frozen=True)
 class Target:
     """``value(results)`` compared with ``threshold`` by ``op`` ("<=" or ">=" or "==");
-    ``primary`` None: primary if the key names the closed loop (:data:`PRIMARY_SET`)."""
+    ``primary`` None: primary if the key names the closed loop (:data:`PRIMARY_SET`);
+    ``modes``: the controllers the figure needs (None: the one its name starts with)."""
 
     name: str
     description: str
-    section: str  # "figures", "accuracy", "ratios" or "solve_stdout"
+    section: str  # a key of STEP_OF
     key: str
     field: str
     op: str
     threshold: float
     unit: str = "s"
     primary: bool | None = None
+    modes: tuple[str, ...] | None = None
+
+    def needs(self) -> tuple[str, ...]:
+        return self.modes if self.modes is not None else (self.name.split("_")[0],)
 
     def value(self, results: dict[str, Any]) -> float | None:
         entry = results.get(self.section, {}).get(self.key)
@@ -48,8 +59,11 @@ class Target:
 
 
 def targets() -> list[Target]:
-    """The targets of the NMPC (issue 11: fast and right from any state, closed loop in the
-    class of the fastest NMPC codes) and of the LMPC, on every problem set that has them."""
+    """The targets of issue 11 (the NMPC fast and right from any state, its closed loop in
+    the class of the fastest NMPC codes, >= 25x do-mpc), of issue 10 (the LTV's median solve
+    near the LMPC's; the MHE's RMSE within 10 % of the EKF's on the step down to 0.05 m with
+    5 mm noise), and the LMPC's of the earlier benchmark (secondary), on every problem set
+    that has them."""
     cold = "random cold states (x0 in [0.02, 2] m, u_prev in [0, 0.1], d in [-0.04, 0.04], r in [0.02, 1.98])"
     out = [
         Target("nmpc_median[closed_loop]", "NMPC median solve <= 0.15 ms, paper closed loop, N = 10", "figures",
@@ -73,11 +87,22 @@ def targets() -> list[Target]:
                    "NMPC u0 within 1e-6 of IPOPT (tol 1e-12) wherever IPOPT solves (0 violations)",
                    "accuracy", f"nmpc.{problem_set}", "violations", "==", 0, unit="count",
                    primary=problem_set != "random_warm"),
-            Target(f"lmpc_median[{problem_set}]", "LMPC median solve <= 0.1 ms", "figures",
-                   f"lmpc.{problem_set}.wall", "median", "<=", 0.1e-3),
+            Target(f"lmpc_median[{problem_set}]", "LMPC median solve <= 0.1 ms (earlier benchmark's target)",
+                   "figures", f"lmpc.{problem_set}.wall", "median", "<=", 0.1e-3, primary=False),
         ]
-    out.append(Target("nmpc_median[random_warm]", "NMPC median solve <= 0.5 ms, random states solved in a row",
-                      "figures", "nmpc.random_warm.wall", "median", "<=", 0.5e-3))
+    out += [
+        Target("nmpc_median[random_warm]", "NMPC median solve <= 0.5 ms, random states solved in a row",
+               "figures", "nmpc.random_warm.wall", "median", "<=", 0.5e-3),
+        Target("ltv_vs_lmpc[closed_loop]", "LTV median solve near the LMPC's: median wall ratio LTV/LMPC <= 2, "
+               "paper closed loop", "ltv_over_lmpc", "closed_loop", "wall_median_ratio", "<=", LTV_RATIO_TARGET,
+               unit="x", primary=True, modes=("ltv", "lmpc")),
+        Target("ltv_vs_lmpc[random_cold]", "LTV/LMPC median wall ratio <= 2, random cold states",
+               "ltv_over_lmpc", "random_cold", "wall_median_ratio", "<=", LTV_RATIO_TARGET, unit="x",
+               primary=False, modes=("ltv", "lmpc")),
+        Target("mhe_rmse[bottom_noise]", "MHE's level RMSE within 10 % of the EKF's (ratio MHE/EKF), NMPC, "
+               "1.6 -> 0.1 -> 0.05 m with 5 mm noise", "estimation", "bottom_noise", "mhe_over_ekf_rmse", "<=",
+               MHE_RMSE_FACTOR, unit="x", primary=True, modes=("nmpc",)),
+    ]
     return out
 
 
@@ -88,9 +113,9 @@ def attach_targets(results: dict[str, Any]) -> None:
 
     results["targets"] += ros_bench.targets(results.get("ros", {}))
     config = results["config"]
-    modes, steps = config.get("modes", ("nmpc", "lmpc")), config.get("steps", list(STEP_OF.values()))
+    modes, steps = config.get("modes", MODES), config.get("steps", list(STEP_OF.values()))
     for target in targets():
-        if target.name.split("_")[0] not in modes or STEP_OF[target.section] not in steps:
+        if not set(target.needs()) <= set(modes) or STEP_OF[target.section] not in steps:
             continue  # not measured in this run
         outcome = target.evaluate(results)
         results["targets"].append(outcome)
@@ -154,8 +179,35 @@ def _figure_rows(results: dict[str, Any]) -> list[list[str]]:
         marks = " ".join(f"{stat}{t['op']}{_ms(t['target'])}:{'PASS' if t['pass'] else 'MISS'}"
                          for stat, t in fig.get("targets", {}).items())
         rows.append([name, str(fig["n"]), _ms(fig["median"]), _ms(fig["p99"]), _ms(fig["max"]),
-                     str(fig.get("failures", "")), marks])
+                     str(fig.get("failures", "")), str(fig.get("ipopt_rescues", "")), marks])
     return rows
+
+
+def _ltv_rows(results: dict[str, Any]) -> list[list[str]]:
+    return [[name, _ms(r["wall_median_s"]), _ms(r["baseline_wall_median_s"]), f"{r['wall_median_ratio']:.2f}",
+             f"{r['solver_median_ratio']:.2f}"] for name, r in results.get("ltv_over_lmpc", {}).items()]
+
+
+def _estimation_rows(results: dict[str, Any]) -> list[list[str]]:
+    rows = []
+    for name, e in results.get("estimation", {}).items():
+        ekf, mhe = e["ekf"], e["mhe"]
+        rows.append([name, e["description"], str(e["samples"]), f"{ekf['rmse_mm']:.3f}", f"{mhe['rmse_mm']:.3f}",
+                     f"{e['mhe_over_ekf_rmse']:.4f}",
+                     f"{_ms(ekf['time']['median'])} / {_ms(ekf['time']['p99'])}",
+                     f"{_ms(mhe['time']['median'])} / {_ms(mhe['time']['p99'])}",
+                     str(mhe["estimator_failures"])])
+    return rows
+
+
+def _rescue_line(results: dict[str, Any]) -> list[str]:
+    sets = [(name.split(".")[1], fig) for name, fig in results["figures"].items()
+            if name.startswith("nmpc.") and name.endswith(".wall") and "ipopt_rescues" in fig]
+    if not sets:
+        return []
+    return ["NMPC solves that the SQP could not finish from any start and IPOPT rescued (`solver_status` "
+            "says \"ipopt rescue\"): " + ", ".join(f"{s} {f['ipopt_rescues']} of {f['n']}" for s, f in sets)
+            + "; fallbacks (IPOPT failed too): " + ", ".join(f"{s} {f['failures']}" for s, f in sets) + ".", ""]
 
 
 def _accuracy_rows(results: dict[str, Any]) -> list[list[str]]:
@@ -236,11 +288,22 @@ def markdown(results: dict[str, Any]) -> str:
         "Times in ms. `.wall`: perf_counter around `controller.solve()` (do-mpc: `make_step()`); "
         "`.solver`: `MPCSolution.solve_time`, the solver call alone (do-mpc: IPOPT `t_wall_total`). "
         "Targets: the NMPC's closed-loop median, its random-cold-state median, p99 and max, its agreement with "
-        "IPOPT, its silence on stdout and its speed-up over do-mpc are primary (issue 11); the LMPC's are stated "
-        "for the closed loop, the other sets are reported against them (secondary).", "",
+        "IPOPT, its silence on stdout and its speed-up over do-mpc, and the ROS graph's lockstep, latency and "
+        "jitter figures are primary (issue 11); so are the LTV's median against the LMPC's and the MHE's RMSE "
+        "against the EKF's (issue 10). The LMPC's solve-time target and the node RSS are the earlier "
+        "benchmark's; other problem sets are reported against the targets too (secondary).", "",
         "## Targets", ""] + _table(["target", "what", "value", "target", "result"], _target_rows(results)) + [
         "", "## Solve and update times", ""] + _table(
-        ["figure", "n", "median", "p99", "max", "failures", "targets"], _figure_rows(results)) + [
+        ["figure", "n", "median", "p99", "max", "failures", "IPOPT rescues", "targets"], _figure_rows(results)) + [
+        "", *_rescue_line(results),
+        "## LTV vs LMPC (median wall time of `solve()`, ms)", ""] + _table(
+        ["set", "LTV", "LMPC", "ratio wall", "ratio solver"], _ltv_rows(results)) + [
+        "", "## Estimators: EKF vs MHE (NMPC closed loop, offline)", "",
+        "RMSE of the level estimate the controller uses against the true level over the run; estimation "
+        "time per sample: propagate + correct of the nonlinear design model's estimator (the run replayed "
+        "through a new estimator, same measurements and estimates), median / p99 ms.", ""] + _table(
+        ["case", "scenario", "samples", "RMSE EKF [mm]", "RMSE MHE [mm]", "MHE/EKF", "EKF time [ms]",
+         "MHE time [ms]", "MHE failures"], _estimation_rows(results)) + [
         "", "## First move vs tightly converged reference", ""] + _table(
         ["controller.set", "reference", "n", "max abs du0 [m3/s]", "violations (>1e-6 or failed)", "fallbacks",
          "reference failures"], _accuracy_rows(results)) + [

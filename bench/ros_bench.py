@@ -1,5 +1,6 @@
-"""The ROS 2 part of the benchmark: the graph's wall time in lockstep, the real-time
-loop's latency and timer jitter, each node's memory, and a fleet of tanks.
+"""The ROS 2 part of the benchmark: the graph's wall time in lockstep (each mode, start-up
+included, and per sample), the real-time loop's latency and timer jitter, each node's
+memory, and a fleet of tanks; their targets (issue 11) for :mod:`bench.report`.
 
 Every measurement starts real node processes in a ROS domain of its own with
 localhost-only discovery, and stops them (SIGINT, then SIGKILL).
@@ -18,6 +19,10 @@ import numpy as np
 import psutil
 import yaml
 
+from tank_bringup_scripts.scenario import paper_scenario
+from tank_plant.model import load_tank_parameters
+from tank_plant.modes import MODES
+
 DOMAIN_BASE = 60
 NODE_MODULES = {
     "plant": "tank_plant.plant_node",
@@ -29,6 +34,18 @@ LATENCY_SAMPLE_TIME = 0.1  # s: a fast loop, to get many samples in little time
 LATENCY_DURATION = 60.0  # s of wall time
 FLEET_SIZES = (1, 5, 10, 20)
 FLEET_DURATION = 16.0  # s of wall time once every tank runs
+#: s of the paper scenario in the short and the long lockstep run of the per-sample cost
+#: (the long one runs on at 0.4 m after the scenario's 400 s: 1000 samples, so that the
+#: spread of the start-up, about a second, moves the per-sample cost by about 1 ms at most).
+SHORT_DURATION, LONG_DURATION = 20.0, 2000.0
+#: Issue 11's targets: lockstep wall time per mode [s], start-up included, and per sample [s];
+#: latency and timer jitter p99 [s]; total RSS of a fleet of FLEET_RSS_TANKS tanks [MB].
+LOCKSTEP_WALL_TARGET = 4.0
+LOCKSTEP_SAMPLE_TARGET = 5e-3
+REALTIME_P99_TARGET = 5e-3
+FLEET_RSS_TARGET_MB, FLEET_RSS_TANKS = 3000.0, 100
+#: The earlier benchmark's bound of each node's RSS [MB].
+NODE_RSS_TARGET_MB = 150.0
 
 
 def _env(domain: int) -> dict[str, str]:
@@ -62,13 +79,30 @@ def _distribution(values, unit_scale: float = 1.0) -> dict:
     return {"n": int(v.size), "median": float(np.median(v)), "p99": float(np.percentile(v, 99)), "max": float(v.max())}
 
 
-def lockstep_wall_time(mode: str, domain: int) -> float:
-    """Wall seconds of ``run --clock lockstep`` for the paper scenario, start-up included."""
+def lockstep_wall_time(mode: str, domain: int, duration: float | None = None) -> float:
+    """Wall seconds of ``run --clock lockstep`` for the paper scenario (``duration`` [s]
+    of it; None: all of it), start-up included."""
+    extra = [] if duration is None else ["--duration", f"{duration:g}"]
     start = time.monotonic()
     subprocess.run([sys.executable, "-m", "tank_bringup_scripts.run", "--mode", mode, "--clock", "lockstep",
-                    "--quiet", "--domain-id", str(domain)], env=_env(domain), check=True,
+                    "--quiet", "--domain-id", str(domain), *extra], env=_env(domain), check=True,
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     return time.monotonic() - start
+
+
+def lockstep(mode: str, domain: int) -> dict:
+    """The paper scenario in lockstep: its wall time [s], start-up included, and the cost
+    per sample [s] from a long run (:data:`LONG_DURATION` s of the scenario) minus a short
+    one (its first :data:`SHORT_DURATION` s), (wall_long - wall_short)/(samples_long -
+    samples_short), so that start-up and shut-down cancel."""
+    T_s = load_tank_parameters().T_s
+    samples = {name: int(round(duration / T_s)) for name, duration in
+               (("paper", paper_scenario().duration), ("long", LONG_DURATION), ("short", SHORT_DURATION))}
+    wall = {"paper": lockstep_wall_time(mode, domain), "long": lockstep_wall_time(mode, domain, LONG_DURATION),
+            "short": lockstep_wall_time(mode, domain, SHORT_DURATION)}
+    return {"wall_s": wall["paper"], "samples": samples["paper"], "long_wall_s": wall["long"],
+            "long_samples": samples["long"], "short_wall_s": wall["short"], "short_samples": samples["short"],
+            "per_sample_s": (wall["long"] - wall["short"]) / (samples["long"] - samples["short"])}
 
 
 class Observer:
@@ -184,19 +218,96 @@ def fleet(k: int, domain: int, work: Path) -> dict:
         missed += miss
         samples += len(a["level"][:-1])
     return {"tanks": k, "startup_s": startup, "samples": samples, "missed_deadlines": missed,
-            "latency_s": _distribution(latencies), "rss_per_process_mb": float(np.mean(rss))}
+            "latency_s": _distribution(latencies), "rss_per_process_mb": float(np.mean(rss)),
+            "rss_total_mb": float(np.sum(rss))}
 
 
 def run(results: dict) -> None:
-    """Measure and store everything under ``results['ros']``."""
+    """Measure and store everything under ``results['ros']``: lockstep for each mode of
+    ``results['config']['modes']`` (default all of :data:`tank_plant.modes.MODES`)."""
+    modes = results.get("config", {}).get("modes", MODES)
     ros: dict = {}
     with tempfile.TemporaryDirectory(prefix="tank_bench_") as tmp:
         work = Path(tmp)
-        ros["lockstep_wall_time_s"] = {mode: lockstep_wall_time(mode, DOMAIN_BASE + i)
-                                       for i, mode in enumerate(("nmpc", "lmpc"))}
-        ros["realtime"] = realtime_loop(DOMAIN_BASE + 2, work)
-        ros["fleet"] = [fleet(k, DOMAIN_BASE + 3 + i, work) for i, k in enumerate(FLEET_SIZES)]
+        ros["lockstep"] = {mode: lockstep(mode, DOMAIN_BASE + i) for i, mode in enumerate(modes)}
+        domain = DOMAIN_BASE + len(modes)
+        ros["realtime"] = realtime_loop(domain, work)
+        ros["fleet"] = [fleet(k, domain + 1 + i, work) for i, k in enumerate(FLEET_SIZES)]
     results["ros"] = ros
+
+
+def _outcome(name: str, description: str, value: float | None, op: str, target: float, unit: str, source: str,
+             primary: bool = True) -> dict:
+    passed = value is not None and (value <= target if op == "<=" else value >= target if op == ">=" else value == target)
+    return {"name": name, "description": description, "value": value, "op": op, "target": target, "unit": unit,
+            "pass": bool(passed), "primary": primary, "source": f"ros.{source}"}
+
+
+def targets(ros: dict) -> list[dict]:
+    """Issue 11's targets for the ROS graph (and the earlier benchmark's node RSS bound), in
+    the format of :mod:`bench.report`."""
+    if "lockstep" not in ros:
+        return []
+    out = []
+    for mode, ls in ros["lockstep"].items():
+        out += [_outcome(f"lockstep_wall[{mode}]", "paper scenario through the ROS graph in lockstep, start-up "
+                         "included", ls["wall_s"], "<=", LOCKSTEP_WALL_TARGET, "s wall", f"lockstep.{mode}.wall_s"),
+                _outcome(f"lockstep_per_sample[{mode}]", f"lockstep cost per sample: ({LONG_DURATION:g} s run - "
+                         f"{SHORT_DURATION:g} s run) / samples between", ls["per_sample_s"], "<=",
+                         LOCKSTEP_SAMPLE_TARGET, "s", f"lockstep.{mode}.per_sample_s")]
+    rt = ros["realtime"]
+    out.append(_outcome("latency_p99", f"real time: measurement -> flow latency p99 (T_s = {rt['sample_time_s']} s)",
+                        rt["latency_s"]["p99"], "<=", REALTIME_P99_TARGET, "s", "realtime.latency_s.p99"))
+    for which in ("plant", "controller"):
+        out.append(_outcome(f"jitter_p99[{which}]", f"real time: {which} timer jitter p99",
+                            rt[f"{which}_timer_jitter_s"]["p99"], "<=", REALTIME_P99_TARGET, "s",
+                            f"realtime.{which}_timer_jitter_s.p99"))
+    for node, rss in rt["rss_end_mb"].items():
+        out.append(_outcome(f"rss[{node}]", f"RSS of the {node} node after warm-up and {LATENCY_DURATION:.0f} s "
+                            "(earlier benchmark's bound)", max(rss, rt["rss_after_warmup_mb"][node]), "<=",
+                            NODE_RSS_TARGET_MB, "MB", f"realtime.rss_end_mb.{node}", primary=False))
+    biggest = max(ros["fleet"], key=lambda f: f["tanks"])
+    out.append(_outcome(f"fleet_missed[{biggest['tanks']}]", f"{biggest['tanks']} tanks with NMPC in real time: "
+                        "missed samples", biggest["missed_deadlines"], "==", 0, "count", "fleet.missed_deadlines"))
+    out.append(_outcome(f"fleet_rss_per_tank[{biggest['tanks']}]", f"RSS per tank, {biggest['tanks']} tanks "
+                        f"(issue 11: {FLEET_RSS_TANKS} tanks in {FLEET_RSS_TARGET_MB / 1e3:g} GB)",
+                        biggest["rss_total_mb"] / biggest["tanks"], "<=", FLEET_RSS_TARGET_MB / FLEET_RSS_TANKS,
+                        "MB", "fleet.rss_total_mb"))
+    return out
+
+
+def markdown_lines(ros: dict) -> list[str]:
+    """The ROS figures as Markdown (times in ms)."""
+    if "lockstep" not in ros:
+        return []
+    rt = ros["realtime"]
+
+    def dist(d: dict) -> str:
+        return f"{d['median'] * 1e3:.2f} / {d['p99'] * 1e3:.2f} / {d['max'] * 1e3:.2f}" if d["n"] else "-"
+
+    lines = ["## ROS 2 graph", "",
+             f"Lockstep paper scenario (run script, start-up included; per sample: a {LONG_DURATION:g} s run minus "
+             f"a {SHORT_DURATION:g} s run, over the samples between):", "",
+             "| mode | paper scenario wall [s] | long run wall [s] | short run wall [s] | per sample [ms] |",
+             "|---|---|---|---|---|"]
+    lines += [f"| {m} | {ls['wall_s']:.2f} | {ls['long_wall_s']:.2f} | {ls['short_wall_s']:.2f} | "
+              f"{ls['per_sample_s'] * 1e3:.2f} |" for m, ls in ros["lockstep"].items()]
+    lines += ["",
+              f"Real time, T_s = {rt['sample_time_s']} s, {rt['samples']} samples, {rt['missed_deadlines']} missed "
+              "(no flow within T_s/2), times median / p99 / max in ms:", "",
+              "| figure | median / p99 / max [ms] |", "|---|---|",
+              f"| measurement -> flow latency | {dist(rt['latency_s'])} |",
+              f"| plant timer jitter | {dist(rt['plant_timer_jitter_s'])} |",
+              f"| controller timer jitter | {dist(rt['controller_timer_jitter_s'])} |", "",
+              "| node | RSS after warm-up [MB] | RSS at the end [MB] |", "|---|---|---|"]
+    lines += [f"| {n} | {rt['rss_after_warmup_mb'][n]:.1f} | {rt['rss_end_mb'][n]:.1f} |" for n in rt["rss_end_mb"]]
+    lines += ["", "Fleet (each tank one composed process, own namespace, T_s = 2 s, real time):", "",
+              "| tanks | start-up [s] | samples | missed | latency median / p99 / max [ms] | RSS per process [MB] "
+              "| RSS total [MB] |", "|---|---|---|---|---|---|---|"]
+    lines += [f"| {f['tanks']} | {f['startup_s']:.1f} | {f['samples']} | {f['missed_deadlines']} | "
+              f"{dist(f['latency_s'])} | {f['rss_per_process_mb']:.0f} | {f['rss_total_mb']:.0f} |"
+              for f in ros["fleet"]]
+    return lines + [""]
 
 
 if __name__ == "__main__":
@@ -205,59 +316,3 @@ if __name__ == "__main__":
     out: dict = {}
     run(out)
     print(json.dumps(out, indent=2))
-
-
-def _outcome(name: str, description: str, value: float | None, op: str, target: float, unit: str, source: str) -> dict:
-    passed = value is not None and (value <= target if op == "<=" else value >= target if op == ">=" else value == target)
-    return {"name": name, "description": description, "value": value, "op": op, "target": target, "unit": unit,
-            "pass": bool(passed), "primary": True, "source": f"ros.{source}"}
-
-
-def targets(ros: dict) -> list[dict]:
-    """The brief's targets for the ROS graph, in the format of :mod:`bench.report`."""
-    if "lockstep_wall_time_s" not in ros:
-        return []
-    out = [_outcome(f"lockstep_wall[{mode}]", "paper scenario through the ROS graph in lockstep, start-up included",
-                    wall, "<=", 10.0, "s wall", f"lockstep_wall_time_s.{mode}")
-           for mode, wall in ros["lockstep_wall_time_s"].items()]
-    rt = ros["realtime"]
-    out.append(_outcome("latency_p99", f"real time: measurement -> flow latency p99 (T_s = {rt['sample_time_s']} s)",
-                        rt["latency_s"]["p99"], "<=", 5e-3, "s", "realtime.latency_s.p99"))
-    for which in ("plant", "controller"):
-        out.append(_outcome(f"jitter_p99[{which}]", f"real time: {which} timer jitter p99",
-                            rt[f"{which}_timer_jitter_s"]["p99"], "<=", 5e-3, "s", f"realtime.{which}_timer_jitter_s.p99"))
-    for node, rss in rt["rss_end_mb"].items():
-        out.append(_outcome(f"rss[{node}]", f"RSS of the {node} node after warm-up and {LATENCY_DURATION:.0f} s",
-                            max(rss, rt["rss_after_warmup_mb"][node]), "<=", 150.0, "MB", f"realtime.rss_end_mb.{node}"))
-    biggest = max(ros["fleet"], key=lambda f: f["tanks"])
-    out.append(_outcome(f"fleet[{biggest['tanks']}]", f"{biggest['tanks']} tanks with NMPC in real time: missed samples",
-                        biggest["missed_deadlines"], "==", 0, "count", "fleet.missed_deadlines"))
-    return out
-
-
-def markdown_lines(ros: dict) -> list[str]:
-    """The ROS figures as Markdown (times in ms)."""
-    if "lockstep_wall_time_s" not in ros:
-        return []
-    rt = ros["realtime"]
-
-    def dist(d: dict) -> str:
-        return f"{d['median'] * 1e3:.2f} / {d['p99'] * 1e3:.2f} / {d['max'] * 1e3:.2f}" if d["n"] else "-"
-
-    lines = ["## ROS 2 graph", "",
-             "Lockstep paper scenario (run script, start-up included): "
-             + ", ".join(f"{m.upper()} {w:.1f} s" for m, w in ros["lockstep_wall_time_s"].items()) + " wall.", "",
-             f"Real time, T_s = {rt['sample_time_s']} s, {rt['samples']} samples, {rt['missed_deadlines']} missed "
-             "(no flow within T_s/2), times median / p99 / max in ms:", "",
-             "| figure | median / p99 / max [ms] |", "|---|---|",
-             f"| measurement -> flow latency | {dist(rt['latency_s'])} |",
-             f"| plant timer jitter | {dist(rt['plant_timer_jitter_s'])} |",
-             f"| controller timer jitter | {dist(rt['controller_timer_jitter_s'])} |", "",
-             "| node | RSS after warm-up [MB] | RSS at the end [MB] |", "|---|---|---|"]
-    lines += [f"| {n} | {rt['rss_after_warmup_mb'][n]:.1f} | {rt['rss_end_mb'][n]:.1f} |" for n in rt["rss_end_mb"]]
-    lines += ["", "Fleet (each tank one composed process, own namespace, T_s = 2 s, real time):", "",
-              "| tanks | start-up [s] | samples | missed | latency median / p99 / max [ms] | RSS per process [MB] |",
-              "|---|---|---|---|---|---|"]
-    lines += [f"| {f['tanks']} | {f['startup_s']:.1f} | {f['samples']} | {f['missed_deadlines']} | "
-              f"{dist(f['latency_s'])} | {f['rss_per_process_mb']:.0f} |" for f in ros["fleet"]]
-    return lines + [""]

@@ -2,10 +2,12 @@
 
     python -m bench.run [--runs 6] [--random 1000] [--seed 1] [--horizons 10,20,50,100]
                         [--scaling-duration 200] [--nmpc-solver sqp] [--out bench] [--skip-ros]
-                        [--modes nmpc,lmpc] [--steps controllers,accuracy,dompc,estimators,scaling]
+                        [--modes nmpc,lmpc,ltv] [--steps controllers,accuracy,dompc,estimators,scaling]
 
 ``--modes nmpc --steps controllers,accuracy,dompc,scaling --skip-ros`` measures the
-NMPC alone (the estimator step needs both modes and is skipped otherwise).
+NMPC alone; the default modes are all of :data:`tank_plant.modes.MODES`. The estimator
+step times the filters on the closed loops of the controllers step and compares the
+EKF with the MHE on the paper, noise and bottom scenarios (:mod:`bench.estimators`).
 
 Writes ``results.json`` (every figure in seconds with median, p99, max, its
 target and pass flag, machine information) and ``results.md`` (printed too).
@@ -33,12 +35,12 @@ from typing import Any
 
 from bench.offline import STEPS, Context
 from bench.report import attach_targets, machine_info, markdown, write_json
-from tank_bringup_scripts.closed_loop import MODES
 from tank_bringup_scripts.scenario import paper_scenario
 from tank_estimator.filters import load_estimator_tuning
 from tank_mpc.nmpc import SOLVERS
 from tank_mpc.settings import load_mpc_settings
 from tank_plant.model import load_tank_parameters
+from tank_plant.modes import MODES
 
 ROS_MODULE = "bench.ros_bench"
 #: The names of the offline steps (``measure_<name>`` in :data:`bench.offline.STEPS`).
@@ -58,7 +60,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--nmpc-solver", default="sqp", choices=[s for s in SOLVERS if s != "ipopt"],
                         help="NMPC solver of the main figures (default sqp; the scaling study runs every one)")
     parser.add_argument("--skip-ros", action="store_true", help="do not run the ROS part (bench/ros_bench.py)")
-    parser.add_argument("--modes", default=",".join(MODES), help="controllers to measure (default nmpc,lmpc)")
+    parser.add_argument("--modes", default=",".join(MODES), help=f"controllers to measure (default {','.join(MODES)})")
     parser.add_argument("--steps", default=",".join(STEP_NAMES),
                         help=f"offline steps to run, in their order (default {','.join(STEP_NAMES)})")
     args = parser.parse_args(argv)
@@ -77,7 +79,8 @@ def new_results(args: argparse.Namespace) -> dict[str, Any]:
                        "nmpc_solver": args.nmpc_solver, "modes": list(args.modes), "steps": list(args.steps),
                        "horizons": [int(n) for n in args.horizons.split(",")],
                        "scaling_duration_s": args.scaling_duration},
-            "figures": {}, "accuracy": {}, "ratios": {}, "scaling": {}, "targets": []}
+            "figures": {}, "accuracy": {}, "ratios": {}, "ltv_over_lmpc": {}, "estimation": {}, "scaling": {},
+            "targets": []}
 
 
 @contextlib.contextmanager

@@ -23,6 +23,7 @@ from tank_estimator.filters import EstimatorTuning
 from tank_mpc.nmpc import NMPC, SOLVERS
 from tank_mpc.settings import MPCSettings
 from tank_plant.model import TankParameters
+from tank_plant.modes import MODES
 
 #: NMPC solvers that are references, not candidates for the controller.
 REFERENCE_SOLVERS = ("ipopt",)
@@ -40,11 +41,11 @@ def local_exponents(horizons: Sequence[int], times: Sequence[float]) -> list[flo
             for n0, n1, t0, t1 in zip(horizons, horizons[1:], times, times[1:])]
 
 
-def variants(modes: Sequence[str] = ("nmpc", "lmpc")) -> list[tuple[str, str, str]]:
-    """(name, closed-loop mode, NMPC solver) of every controller to scale: the LMPC and
-    each NMPC solver of :data:`tank_mpc.nmpc.SOLVERS` that is not a reference."""
+def variants(modes: Sequence[str] = MODES) -> list[tuple[str, str, str]]:
+    """(name, closed-loop mode, NMPC solver) of every controller to scale: each NMPC solver
+    of :data:`tank_mpc.nmpc.SOLVERS` that is not a reference, and the other modes."""
     out = [(f"nmpc.{solver}", "nmpc", solver) for solver in SOLVERS if solver not in REFERENCE_SOLVERS] + \
-        [("lmpc", "lmpc", "sqp")]
+        [(mode, mode, "sqp") for mode in MODES if mode != "nmpc"]
     return [variant for variant in out if variant[1] in modes]
 
 
@@ -67,7 +68,7 @@ def scale(mode: str, solver: str, horizons: Sequence[int], scenario: Scenario, p
 
 
 def scaling_figures(horizons: Sequence[int], scenario: Scenario, params: TankParameters, settings: MPCSettings,
-                    tuning: EstimatorTuning, modes: Sequence[str] = ("nmpc", "lmpc")) -> dict[str, dict[str, Any]]:
+                    tuning: EstimatorTuning, modes: Sequence[str] = MODES) -> dict[str, dict[str, Any]]:
     """:func:`scale` for every :func:`variants` entry of ``modes``."""
     return {name: scale(mode, solver, horizons, scenario, params, settings, tuning)
             for name, mode, solver in variants(modes)}

@@ -22,6 +22,9 @@ import numpy as np
 from bench.problems import Problem
 from tank_mpc.base import RecedingHorizonController
 
+#: What ``MPCSolution.solver_status`` of the NMPC contains when IPOPT rescued a failed SQP solve.
+RESCUE_STATUS = "ipopt rescue"
+
 
 def summary(samples: Sequence[float] | np.ndarray, unit: str = "s", **extra: Any) -> dict[str, Any]:
     """n, median, p99 and max of ``samples`` (plus ``extra`` keys)."""
@@ -33,21 +36,36 @@ def summary(samples: Sequence[float] | np.ndarray, unit: str = "s", **extra: Any
 @dataclass
 class SolveRecord:
     """Per-solve outcome of a sequence: wall and solver time [s], first move [m^3/s],
-    success (False also for a fallback), and whether a level slack was active."""
+    success (False also for a fallback), whether a level slack was active, and the
+    solver's status text (``MPCSolution.solver_status``)."""
 
     wall: list[float] = field(default_factory=list)
     solver: list[float] = field(default_factory=list)
     u0: list[float] = field(default_factory=list)
     success: list[bool] = field(default_factory=list)
     slack: list[bool] = field(default_factory=list)
+    status: list[str] = field(default_factory=list)
 
     def extend(self, other: SolveRecord) -> None:
-        for name in ("wall", "solver", "u0", "success", "slack"):
+        for name in ("wall", "solver", "u0", "success", "slack", "status"):
             getattr(self, name).extend(getattr(other, name))
 
     @property
     def failures(self) -> int:
         return int(len(self.success) - sum(self.success))
+
+    @property
+    def rescues(self) -> int:
+        """Solves the NMPC's SQP could not finish from any start and IPOPT solved instead."""
+        return sum(RESCUE_STATUS in status for status in self.status)
+
+
+def median_ratios(record: SolveRecord, baseline: SolveRecord) -> dict[str, float]:
+    """Median wall and solver time of ``record`` over those of ``baseline``, and both
+    median wall times [s]."""
+    return {"wall_median_ratio": float(np.median(record.wall) / np.median(baseline.wall)),
+            "solver_median_ratio": float(np.median(record.solver) / np.median(baseline.solver)),
+            "wall_median_s": float(np.median(record.wall)), "baseline_wall_median_s": float(np.median(baseline.wall))}
 
 
 def _slack_active(levels: np.ndarray, h_min: float, h_max: float, tol: float = 1e-9) -> bool:
@@ -92,6 +110,7 @@ def solve_sequence(controller: RecedingHorizonController, problems: Sequence[Pro
         record.u0.append(solution.u)
         record.success.append(solution.success)
         record.slack.append(_slack_active(solution.levels, st.h_min, st.h_max))
+        record.status.append(solution.solver_status)
     return record
 
 
