@@ -670,7 +670,8 @@ class NMPC(RecedingHorizonController):
             stats = nlpsol.stats()
         except RuntimeError:  # CasADi cannot report a status it never set
             stats = {}
-        info = dict(solver_status=str(stats.get("return_status", error or "no status")),
+        solver_name = "ipopt" if nlpsol is not self._nlpsol else self.solver_name
+        info = dict(solver_status=f"{solver_name}: {stats.get('return_status', error or 'no status')}",
                     iterations=int(stats.get("iter_count", 0)), solve_time=solve_time)
         w = None if sol is None else np.asarray(sol["x"], dtype=float).ravel()
         if w is None or not stats.get("success", False) or not np.all(np.isfinite(w)):

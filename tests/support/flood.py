@@ -1,0 +1,62 @@
+"""A hostile or buggy reference client, in its own process:
+
+``python tests/support/flood.py NAMESPACE POINTS RATE SECONDS`` publishes, once the
+controller's reference subscriptions are matched, one ``reference_trajectory`` of POINTS
+points (levels 0.5 m, one a second), then for SECONDS wall seconds ``setpoint`` messages at
+about RATE a second, cycling through NaN, +inf, -inf, a level above the tank, a negative
+level and a valid level (0.8 m). Prints "flood start", then "flood done N ELAPSED" with the
+number of setpoints sent.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+import rclpy
+from builtin_interfaces.msg import Duration
+from rclpy.node import Node
+from std_msgs.msg import Float64
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from tank_plant.ros.names import COMMAND_QOS, Topics
+
+#: The setpoints of the flood, in turn [m]: impossible, out of range, valid.
+VALUES = (math.nan, math.inf, -math.inf, 99.0, -1.0, 0.8)
+#: Setpoints published between two checks of the pace.
+BATCH = 250
+
+
+def trajectory(points: int) -> JointTrajectory:
+    msg = JointTrajectory()
+    msg.points = [JointTrajectoryPoint(positions=[0.5], time_from_start=Duration(sec=k)) for k in range(points)]
+    return msg
+
+
+def main(argv: list[str]) -> int:
+    namespace, points, rate, seconds = argv[0], int(argv[1]), float(argv[2]), float(argv[3])
+    rclpy.init()
+    node = Node("flood", namespace=namespace)
+    pub_trajectory = node.create_publisher(JointTrajectory, Topics.REFERENCE_TRAJECTORY, COMMAND_QOS)
+    pub_setpoint = node.create_publisher(Float64, Topics.SETPOINT, COMMAND_QOS)
+    try:
+        while pub_trajectory.get_subscription_count() == 0 or pub_setpoint.get_subscription_count() == 0:
+            rclpy.spin_once(node, timeout_sec=0.02)
+        print("flood start", flush=True)
+        pub_trajectory.publish(trajectory(points))
+        start, sent = time.monotonic(), 0
+        messages = [Float64(data=v) for v in VALUES]
+        while time.monotonic() - start < seconds:
+            for _ in range(BATCH):
+                pub_setpoint.publish(messages[sent % len(messages)])
+                sent += 1
+            time.sleep(max(0.0, start + sent / rate - time.monotonic()))
+        print(f"flood done {sent} {time.monotonic() - start:.3f}", flush=True)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
