@@ -28,6 +28,7 @@ setup(
             'compare = tank_bringup_scripts.compare:main',
             'reference_publisher = tank_bringup_scripts.reference_publisher:main',
             'recorder = tank_bringup_scripts.recorder:main',
+            'fleet = tank_bringup_scripts.fleet:main',
         ],
     },
 )

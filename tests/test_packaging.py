@@ -24,7 +24,7 @@ from support.processes import PACKAGES, REPO
 MODULE_DEPENDENCY = {
     "numpy": "python3-numpy", "scipy": "python3-scipy", "yaml": "python3-yaml",
     "matplotlib": "python3-matplotlib", "casadi": "casadi-pip", "osqp": "osqp", "rosbags": "rosbags",
-    "mcap": "mcap", "mcap_ros2": "mcap-ros2-support",
+    "mcap": "mcap", "mcap_ros2": "mcap-ros2-support", "psutil": "python3-psutil",
 }
 
 #: Names that requirements-ros.txt must not contain: a ROS stack or ROS tooling from PyPI beside

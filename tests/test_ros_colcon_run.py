@@ -25,7 +25,7 @@ EXECUTABLES = {
     "tank_plant": {"plant"},
     "tank_estimator": {"estimator"},
     "tank_mpc": {"controller"},
-    "tank_bringup_scripts": {"simulate", "run", "report", "compare", "reference_publisher", "recorder"},
+    "tank_bringup_scripts": {"simulate", "run", "report", "compare", "reference_publisher", "recorder", "fleet"},
 }
 
 #: ``ros2 pkg executables`` (ros2pkg.api.get_executable_paths), ``ros2 pkg prefix`` and the module

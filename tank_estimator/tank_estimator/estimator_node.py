@@ -45,7 +45,7 @@ from tank_plant.ros.parameters import accepted, declare_parameters, declare_tank
 from tank_plant.table import Setting
 from tank_plant.ros.runner import run_node
 
-#: How often a measurement's wait for its applied flow is checked [wall s].
+#: How often a measurement's wait for its applied flow is checked [wall s] (only while one waits).
 INPUT_WAIT_PERIOD = 0.01
 
 ESTIMATOR_SPECS = [
@@ -86,7 +86,7 @@ class EstimatorNode(Node):
         self.last_good: Time | None = None  # node-clock time of the last estimate
         self._last_problem = ""
         steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self.create_timer(INPUT_WAIT_PERIOD, self._on_wait_timer, clock=steady)
+        self.wait_timer = self.create_timer(INPUT_WAIT_PERIOD, self._on_wait_timer, clock=steady, autostart=False)
         self.create_timer(1.0, self._publish_diagnostics, clock=steady)
         self.get_logger().info(f"estimator ready: {self.values['estimator.method'].upper()} (nonlinear) and KF (linear) "
                                "on (level, disturbance)")
@@ -128,6 +128,12 @@ class EstimatorNode(Node):
         if result.estimate is not None:
             self.last_good = self.get_clock().now()
             self._publish_estimate(result.estimate)
+        # The wait timer runs only while a measurement waits for its flow: a fleet of
+        # estimators in one process does not wake up for nothing.
+        if self.pairing.waiting is None:
+            self.wait_timer.cancel()
+        elif self.wait_timer.is_canceled():
+            self.wait_timer.reset()
 
     # -- outputs -------------------------------------------------------------------------
     def _publish_estimate(self, estimate: StateEstimate) -> None:

@@ -8,10 +8,16 @@ stamp meaning "from receipt"; the level holds between points) or a constant
 ``setpoint`` (std_msgs/Float64), whichever came last; solves; publishes
 ``inlet_flow`` [m^3/s], ``predicted_level`` and a status on ``/diagnostics``.
 
-The sample timer starts with the first estimate, a quarter of a sample ahead of
-the measurements: each sample falls due just before its estimate and is solved as
-soon as the estimate arrives (at most ``estimate_wait`` wall seconds later, else
-with the last one). ``mode`` (nmpc | lmpc) switches at run time,
+Timing of the samples. On wall time (``use_sim_time`` false at start-up, the plant
+in real time) each estimate is solved the moment it arrives, once per sample: sample
+n is due at its own instant phase + n*T_s, where the phase is re-set by every estimate
+(the estimate of sample n = round((now - phase)/T_s)), so neither a late estimate nor a
+late timer shifts the later samples; a sample whose estimate has not come within
+``estimate_wait`` of its instant is solved with the last one. On sim time the sample
+timer starts with the first estimate, a quarter of a sample ahead of the measurements:
+each sample falls due just before its estimate and is solved as soon as the estimate
+arrives (at most ``estimate_wait`` wall seconds later, else with the last one).
+``mode`` (nmpc | lmpc) switches at run time,
 bumplessly: the new controller starts from the applied input under the same rate
 limit. Fallbacks, reported on /diagnostics: a failed solve applies the shifted
 previous plan (its remaining N - 1 moves), then the other controller, then holds the
@@ -21,6 +27,7 @@ input, rate-limited, to the open-loop flow that holds the reference
 """
 from __future__ import annotations
 
+import inspect
 import math
 import time
 
@@ -56,8 +63,10 @@ from tank_plant.table import Setting
 from tank_plant.ros.runner import run_node
 
 WATCHDOG_PERIOD = 0.005
-#: The sample timer fires this fraction of T_s before the estimate of the sample is due.
+#: The sample timer fires this fraction of T_s before the estimate of the sample is due (sim time).
 SAMPLE_LEAD = 0.25
+#: Shortest delay a one-shot timer is armed with [s] (a period of 0 would fire continuously).
+MIN_TIMER_DELAY = 1e-3
 #: A reference trajectory may have at most this many points; a serialized message larger than
 #: MAX_TRAJECTORY_BYTES (a generous bound for that many one-level points) is refused unread.
 MAX_TRAJECTORY_POINTS = 10_000
@@ -122,9 +131,21 @@ class ControllerNode(Node):
         self._reference_status_sent = -math.inf
         self._mode_event = ""
         steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self.create_timer(WATCHDOG_PERIOD, self._on_watchdog, clock=steady)
-        self.create_timer(REFERENCE_STATUS_PERIOD, self._flush_reference_status, clock=steady)
-        self.create_timer(1.0, self._on_idle_status, clock=steady)
+        # Wall time or sim time, fixed at start-up (see the module docstring).
+        self.wall_clock = not self.get_clock().ros_time_is_active
+        self.wall_phase: float | None = None  # time.monotonic() at which the estimate of sample 0 came
+        self.wall_sample = -1  # index of the last sample solved on wall time
+        if self.wall_clock:
+            self.deadline_timer = self.create_timer(self.tank.T_s, self._on_wall_deadline, clock=steady,
+                                                    autostart=False)
+        else:
+            self.create_timer(WATCHDOG_PERIOD, self._on_watchdog, clock=steady)
+        # Timers that have work only now and then run only then (the flush of a throttled
+        # reference status; the idle status until the first sample): a fleet of controllers
+        # in one process does not wake up for nothing.
+        self.reference_status_timer = self.create_timer(REFERENCE_STATUS_PERIOD, self._flush_reference_status,
+                                                        clock=steady, autostart=False)
+        self.idle_timer = self.create_timer(1.0, self._on_idle_status, clock=steady)
         self.pub_mode.publish(String(data=self.supervisor.mode))
         self.get_logger().info(f"controller ready: mode={self.supervisor.mode}, N={self.supervisor.settings.N}, "
                                f"T_s={self.tank.T_s} s")
@@ -159,16 +180,15 @@ class ControllerNode(Node):
             return
         self.estimate_time = self.get_clock().now()
         self.fresh_estimate = True
-        if self.sample_timer is None:
+        if self.wall_clock:
+            self._on_wall_estimate()
+        elif self.sample_timer is None:
             self._start_sampling()
         elif self.due_since is not None:
             self._run_sample()
 
-    def _once(self, callback):
-        def take(msg, message_info) -> None:
-            if self.reference_once.first(message_info):
-                callback(msg)
-        return take
+    def _once(self, callback) -> FirstDeliveryCallback:
+        return FirstDeliveryCallback(self.reference_once, callback)
 
     def _on_setpoint(self, msg: Float64) -> None:
         value = finite_float(msg.data)
@@ -234,14 +254,46 @@ class ControllerNode(Node):
         self._pending_reference_status = (level, message, values)
         if time.monotonic() - self._reference_status_sent >= REFERENCE_STATUS_PERIOD:
             self._flush_reference_status()
+        elif self.reference_status_timer.is_canceled():
+            self.reference_status_timer.reset()  # the newest one goes out once the period is over
 
     def _flush_reference_status(self) -> None:
+        self.reference_status_timer.cancel()
         if self._pending_reference_status is not None:
             self._reference_status_sent = time.monotonic()
             self._publish_status(*self._pending_reference_status)
             self._pending_reference_status = None
 
-    # -- timing of the sample -------------------------------------------------------------
+    # -- timing of the sample on wall time -------------------------------------------------
+    def _on_wall_estimate(self) -> None:
+        """The estimate of sample n = round((now - phase)/T_s) re-sets the phase to its own
+        arrival and, unless sample n has been solved already, is solved now."""
+        now, T_s = time.monotonic(), self.tank.T_s
+        n = 0 if self.wall_phase is None else round((now - self.wall_phase) / T_s)
+        self.wall_phase = now - n * T_s
+        if n > self.wall_sample:
+            self.wall_sample = n
+            self._run_sample()
+        self._arm_wall_deadline()
+
+    def _on_wall_deadline(self) -> None:
+        """No estimate within ``estimate_wait`` of the next sample's instant: that sample
+        (or, after a stall of the process, the one of the present instant) is solved with
+        the last estimate; the supervisor judges its age."""
+        T_s, wait = self.tank.T_s, self.parameter_values["estimate_wait"]
+        due_now = round((time.monotonic() - wait - self.wall_phase) / T_s)
+        self.wall_sample = max(self.wall_sample + 1, due_now)
+        self._run_sample()
+        self._arm_wall_deadline()
+
+    def _arm_wall_deadline(self) -> None:
+        """One shot at phase + (n + 1)*T_s + estimate_wait, n the last sample solved."""
+        due = self.wall_phase + (self.wall_sample + 1) * self.tank.T_s + self.parameter_values["estimate_wait"]
+        delay = max(due - time.monotonic(), MIN_TIMER_DELAY)
+        self.deadline_timer.timer_period_ns = round(delay * 1e9)
+        self.deadline_timer.reset()
+
+    # -- timing of the sample on sim time ----------------------------------------------------
     def _on_sample_timer(self) -> None:
         if self.fresh_estimate:
             self._run_sample()
@@ -309,7 +361,9 @@ class ControllerNode(Node):
 
     def _on_idle_status(self) -> None:
         """Until the first sample, say once a second what the controller waits for."""
-        if self.supervisor.samples == 0:
+        if self.supervisor.samples > 0:
+            self.idle_timer.cancel()
+        else:
             self._publish_status(DiagnosticStatus.WARN, "waiting for the first state estimate",
                                  {"mode": self.supervisor.mode, "reference_source": self.reference_source,
                                   "estimate_connected": self.sub_estimate.get_publisher_count() > 0
@@ -328,6 +382,25 @@ class ControllerNode(Node):
     def _publish_status(self, level: bytes, message: str, values: dict) -> None:
         status = diagnostic_status(self.get_fully_qualified_name(), "MPC", level, message, values)
         self.pub_diagnostics.publish(diagnostic_array(self, status))
+
+
+class FirstDeliveryCallback:
+    """The callback of one of the two subscriptions of a reference topic: ``callback(msg)``
+    for the first delivery of each message only (:class:`FirstDelivery`, by its message
+    info). It declares the signature (msg, message_info), so rclpy passes the message info;
+    rclpy's wait-set executors call it with the two, the EventsExecutor of rclpy 7.1 (Jazzy)
+    with the pair as one tuple: both calls are accepted."""
+
+    __signature__ = inspect.Signature([inspect.Parameter(name, inspect.Parameter.POSITIONAL_ONLY)
+                                       for name in ("msg", "message_info")])
+
+    def __init__(self, once: FirstDelivery, callback) -> None:
+        self.once, self.callback = once, callback
+
+    def __call__(self, *delivery) -> None:
+        msg, message_info = delivery if len(delivery) == 2 else delivery[0]
+        if self.once.first(message_info):
+            self.callback(msg)
 
 
 def rclpy_duration(msg: Duration) -> RclpyDuration:

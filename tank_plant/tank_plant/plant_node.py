@@ -6,7 +6,9 @@ Publishes, at every sample t_k = k*T_s, in this order: ``applied_inlet_flow``
 
 Clock modes (parameter ``clock_mode``, read-only):
 
-* ``realtime``: wall time; samples on a wall timer.
+* ``realtime``: wall time; samples on a wall timer, each its own instant of the wall
+  clock: sample k = round((now - start)/T_s), so a late timer delays one sample and
+  shifts none of the later ones (a sample the timer skipped is not published).
 * ``accelerated``: publishes ``/clock`` in steps of ``clock_step`` at
   ``real_time_factor`` times wall speed; the other nodes run with use_sim_time.
 * ``lockstep``: publishes ``/clock`` and advances sim time as fast as the other
@@ -117,7 +119,7 @@ class PlantNode(Node):
         self._last_warning = ""
         self._failsafe_logged = False
         steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self.create_timer(WAITING_CHECK_PERIOD, self._on_waiting_for_command, clock=steady)
+        self.waiting_timer = self.create_timer(WAITING_CHECK_PERIOD, self._on_waiting_for_command, clock=steady)
         if self.mode == "realtime":
             self._wall_start = time.monotonic()
             self.create_timer(self.params.T_s, self._on_realtime_sample, clock=steady)
@@ -237,8 +239,11 @@ class PlantNode(Node):
         """Until the first valid command, say so (throttled): the valve holds its initial flow
         and goes to the fail-safe flow after command_timeout."""
         p = self.process
+        if p.commands_applied > 0:
+            self.waiting_timer.cancel()  # nothing more to say
+            return
         running = self.mode == "realtime" or self.running
-        if running and p.commands_applied == 0:
+        if running:
             self.get_logger().warning(
                 f"waiting for the first command on {self.sub_command.topic_name} "
                 f"({self.sub_command.get_publisher_count()} publishers): valve at {p.flow} m^3/s, "
@@ -247,7 +252,10 @@ class PlantNode(Node):
 
     # -- realtime and accelerated ------------------------------------------------------
     def _on_realtime_sample(self) -> None:
-        self.k += 1
+        k = round((time.monotonic() - self._wall_start) / self.params.T_s)
+        if k <= self.k:
+            return
+        self.k = k
         self.sim_time = self._sample_time(self.k)
         if not self._check_stop():
             self._publish_sample()

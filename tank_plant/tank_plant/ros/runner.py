@@ -9,7 +9,7 @@ from typing import Any
 
 import rclpy
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
@@ -28,7 +28,7 @@ def _wait_for_acks(nodes: list[Node]) -> None:
             publisher.wait_for_all_acked(Duration(seconds=left))
 
 
-def _drain(executor: SingleThreadedExecutor, handled: Callable[[], int]) -> None:
+def _drain(executor: Executor, handled: Callable[[], int]) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     start = idle_since = time.monotonic()
     count = handled()
@@ -55,8 +55,10 @@ DRAIN_LIMIT = 3.0
 
 
 def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = None,
-              drain: Callable[[Node], int] | None = None) -> int:
-    """Create the nodes, compose them in one executor, spin until Ctrl-C, SIGTERM or shutdown.
+              drain: Callable[[Node], int] | None = None,
+              executor_class: Callable[[], Executor] = SingleThreadedExecutor) -> int:
+    """Create the nodes, compose them in one executor (``executor_class()``), spin until
+    Ctrl-C, SIGTERM or shutdown.
 
     Spins with a short timeout so that a signal always ends the loop. A signal does
     not shut ROS down at once: every publisher first gets up to ``ACK_WAIT`` seconds
@@ -83,7 +85,7 @@ def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = 
     try:
         for factory in factories:
             nodes.append(factory())
-        executor = SingleThreadedExecutor()
+        executor = executor_class()
         for node in nodes:
             executor.add_node(node)
         signal.signal(signal.SIGINT, _interrupt)

@@ -1,0 +1,487 @@
+"""A fleet of tanks in real time, several tanks' nodes composed in each process.
+
+``python -m tank_bringup_scripts.fleet --tanks K --mode nmpc|lmpc [--duration S]
+[--domain-id D] [--processes P] [--json FILE] [--network-discovery] [--nodes KINDS]``
+runs K tanks in the namespaces /tank1 ... /tankK on the wall clock (the plant in
+``realtime``, T_s of tank.yaml), their nodes spread over P child processes (default:
+one per core, at most one per TANKS_PER_PROCESS tanks), each child one executor with the
+ordinary node classes (separate rclpy nodes; rclpy's EventsExecutor unless ``--executor
+single``, which costs several times the CPU: it rebuilds its wait set of every entity
+of every node on each wake-up). The children run with
+this Python, each in its own process group, and get SIGINT when this process dies;
+SIGINT or SIGTERM here stops all of them (SIGKILL after STOP_TIMEOUT s).
+
+A watcher in this process (outside the fleet) subscribes to every /tankN/level and
+/tankN/inlet_flow. Once every tank has published a flow and ``--warmup`` seconds have
+passed, it counts over ``--duration`` seconds, per tank and sample, whether the flow of
+the sample came on time: a flow received within T_s/2 after the sample's measured
+level (times of reception by the watcher's DDS reader). A sample is missed if its flow
+came later or not at all, or if its level never came (a gap in the levels). From psutil,
+over the same window, the CPU time of the children (user + system) gives the cost per
+tank and sample,
+
+    CPU per tank-sample [ms] = 1000 * (sum of the children's CPU time [s]) / (K * duration / T_s),
+
+and their resident memory at the end of the window RSS total and per tank [MB].
+``--tanks`` takes a list (``20,50,100``): one fleet after the other, and the largest K
+with 0 missed samples. ``--json FILE`` writes all of it.
+
+Across machines: ``--network-discovery`` (ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET instead
+of LOCALHOST; ROS_STATIC_PEERS from the environment is passed on) and ``--nodes``, e.g.
+``--nodes plants`` on one machine and ``--nodes estimators,controllers`` on another
+(controllers come with their reference publishers); ``--no-watch`` runs the nodes only,
+until SIGINT or SIGTERM.
+"""
+from __future__ import annotations
+
+import argparse
+import bisect
+import inspect
+import json
+import math
+import os
+import signal
+import sys
+import tempfile
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from functools import partial
+from pathlib import Path
+
+from tank_bringup_scripts.run import DEFAULT_DOMAIN_ID, Stack, stack_environment
+from tank_plant.modes import MODES
+
+#: Node kinds by the names ``--nodes`` takes.
+NODE_GROUPS = {
+    "plants": ("plant",),
+    "estimators": ("estimator",),
+    "controllers": ("reference_publisher", "controller"),
+}
+ALL_NODES, NO_NODES = "all", "none"
+#: The order in which each child builds its nodes: all tanks' nodes of one kind, the plants last.
+NODE_ORDER = ("reference_publisher", "estimator", "controller", "plant")
+EXECUTORS = ("events", "single")
+#: Default number of children: one per core, but none for fewer than this many tanks (on this
+#: 2-core machine 50 tanks take about a third of a core in one child; a child costs ~140 MB).
+TANKS_PER_PROCESS = 50
+#: Wall seconds the steady window lasts by default, and the warm-up before it.
+DEFAULT_DURATION = 60.0
+DEFAULT_WARMUP = 10.0
+#: Wall seconds allowed until every tank has published its first flow.
+STARTUP_TIMEOUT = 300.0
+#: Wall seconds from the stop request until every child is gone (SIGKILL for the rest).
+STOP_TIMEOUT = 10.0
+#: A flow is on time if it is received within this fraction of T_s after its sample's level.
+DEADLINE_FRACTION = 0.5
+#: Levels further apart than this many sample times mean that samples in between never came.
+GAP_FACTOR = 1.5
+#: At most this many missed samples are listed one by one in the JSON.
+MISSED_LISTED = 100
+#: How long the watcher's executor waits for a message per turn [s].
+WATCH_SPIN = 0.05
+MEGABYTE = 2 ** 20
+
+
+def namespace(tank: int) -> str:
+    return f"/tank{tank}"
+
+
+def parse_tanks(text: str) -> list[int]:
+    """``"20,50,100"`` -> [20, 50, 100] (each >= 1)."""
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of tanks or a list like 20,50,100, got {text!r}") from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"numbers of tanks must be >= 1, got {text!r}")
+    return values
+
+
+def parse_nodes(text: str) -> tuple[str, ...]:
+    """``"estimators,controllers"`` -> the node kinds to run here (``all``: every kind, ``none``: no node)."""
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if names == [ALL_NODES]:
+        names = list(NODE_GROUPS)
+    elif names == [NO_NODES]:
+        return ()
+    unknown = [n for n in names if n not in NODE_GROUPS]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(f"--nodes takes {ALL_NODES}, {NO_NODES} or a list of "
+                                         f"{', '.join(NODE_GROUPS)}; got {text!r}")
+    return tuple(kind for name in NODE_GROUPS if name in names for kind in NODE_GROUPS[name])
+
+
+def default_processes(tanks: int) -> int:
+    """One child per core, at most one per TANKS_PER_PROCESS tanks (at least one)."""
+    return max(1, min(os.cpu_count() or 1, math.ceil(tanks / TANKS_PER_PROCESS)))
+
+
+def partition(tanks: int, processes: int) -> list[range]:
+    """Tanks 1..``tanks`` in ``processes`` contiguous ranges of nearly equal size."""
+    processes = max(1, min(processes, tanks))
+    size, extra = divmod(tanks, processes)
+    out, first = [], 1
+    for i in range(processes):
+        n = size + (1 if i < extra else 0)
+        out.append(range(first, first + n))
+        first += n
+    return out
+
+
+# -- the child: several tanks' nodes in one executor ------------------------------------------
+
+def node_factories(tanks: Iterable[int], kinds: Sequence[str], mode: str) -> list:
+    """One factory per node: each tank's nodes of ``kinds`` in its namespace, kind by kind and
+    the plants last, so that every plant starts its clock just before the executor spins (a
+    plant built while the other tanks' nodes are built would go without commands meanwhile)."""
+    from rclpy.parameter import Parameter
+
+    from tank_bringup_scripts.reference_publisher import ReferencePublisher
+    from tank_estimator.estimator_node import EstimatorNode
+    from tank_mpc.controller_node import ControllerNode
+    from tank_plant.plant_node import PlantNode
+
+    classes = {"reference_publisher": ReferencePublisher, "estimator": EstimatorNode,
+               "controller": ControllerNode, "plant": PlantNode}
+    overrides = {"plant": [Parameter("clock_mode", value="realtime")], "controller": [Parameter("mode", value=mode)]}
+    return [partial(classes[kind], namespace=namespace(tank), parameter_overrides=overrides.get(kind, []))
+            for kind in NODE_ORDER if kind in kinds for tank in tanks]
+
+
+def executor_class(name: str):
+    """The executor class of ``--executor`` NAME (events: rclpy's EventsExecutor)."""
+    if name == "events":
+        from rclpy.experimental.events_executor import EventsExecutor
+
+        return EventsExecutor
+    from rclpy.executors import SingleThreadedExecutor
+
+    return SingleThreadedExecutor
+
+
+def run_worker(args: argparse.Namespace) -> int:
+    from tank_plant.ros.runner import run_nodes
+
+    first, last = (int(v) for v in args.worker.split("-"))
+    return run_nodes(node_factories(range(first, last + 1), args.nodes, args.mode),
+                     ["--ros-args", "--log-level", args.log_level], executor_class=executor_class(args.executor))
+
+
+# -- the watcher ---------------------------------------------------------------------------------
+
+@dataclass
+class TankTiming:
+    """Times [s] at which the watcher received one tank's levels and flows."""
+
+    levels: list[float] = field(default_factory=list)
+    flows: list[float] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class WindowResult:
+    """One tank over the window: samples (levels received, plus those that never came), the
+    latency [s] from each level to the first flow after it (if one came within T_s), and the
+    missed samples as (seconds into the window, what went wrong)."""
+
+    samples: int
+    latencies: list[float]
+    missed: list[tuple[float, str]]
+
+
+def judge_window(timing: TankTiming, start: float, end: float, T_s: float) -> WindowResult:
+    """The samples whose level came in [start, end): on time if a flow came within
+    DEADLINE_FRACTION*T_s after the level; levels that never came (gaps longer than
+    GAP_FACTOR*T_s between levels, from ``start`` and up to ``end``) count as missed."""
+    levels = sorted(timing.levels)
+    flows = sorted(timing.flows)
+    deadline = DEADLINE_FRACTION * T_s
+    inside = [t for t in levels if start <= t < end]
+    latencies, missed = [], []
+    for t in inside:
+        i = bisect.bisect_right(flows, t)
+        if i < len(flows) and flows[i] - t < T_s:
+            latencies.append(flows[i] - t)
+            if flows[i] - t > deadline:
+                missed.append((t - start, f"flow {flows[i] - t:.3f} s after the level"))
+        else:
+            missed.append((t - start, f"no flow within {T_s} s of the level"))
+    before = [t for t in levels if t < start]
+    marks = ([before[-1]] if before else [start - T_s / 2]) + inside + [end + T_s / 2]
+    never = 0
+    for a, b in zip(marks, marks[1:]):
+        if b - a > GAP_FACTOR * T_s:
+            never += round((b - a) / T_s) - 1
+            missed += [(a - start, f"no level for {b - a:.3f} s")] * (round((b - a) / T_s) - 1)
+    return WindowResult(len(inside) + never, latencies, sorted(missed))
+
+
+class ReceptionTimes:
+    """A subscription callback that appends the message's reception time [s, system clock] to
+    ``times``: the time the DDS reader stamped in the message info (else the present time), so
+    that the watcher's own executor does not blur the latencies. Declared as taking the message
+    info; rclpy's wait-set executors pass (msg, info), the EventsExecutor of rclpy 7.1 (Jazzy)
+    the pair as one tuple: both are accepted."""
+
+    __signature__ = inspect.Signature([inspect.Parameter(name, inspect.Parameter.POSITIONAL_ONLY)
+                                       for name in ("msg", "message_info")])
+
+    def __init__(self, times: list[float]) -> None:
+        self.times = times
+
+    def __call__(self, *delivery) -> None:
+        _, message_info = delivery if len(delivery) == 2 else delivery[0]
+        received = message_info.get("received_timestamp") or 0
+        self.times.append(received / 1e9 if received > 0 else time.time())
+
+
+class Watcher:
+    """An rclpy node in this process (its own context and executor, the EventsExecutor: a wait
+    set of 2K subscriptions rebuilt on every message and graph event would cost a core at
+    K = 150) that records, per tank, when each level and each flow was received."""
+
+    def __init__(self, tanks: int, executor: str) -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.node import Node
+        from rclpy.signals import SignalHandlerOptions
+        from std_msgs.msg import Float64
+
+        from tank_plant.ros.names import DATA_QOS, Topics
+
+        self.context = Context()
+        rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
+        self.node = Node("fleet_watcher", context=self.context, start_parameter_services=False)
+        self.executor = executor_class(executor)(context=self.context)
+        self.executor.add_node(self.node)
+        self.timing = {tank: TankTiming() for tank in range(1, tanks + 1)}
+        for tank, timing in self.timing.items():
+            for topic, times in ((Topics.LEVEL, timing.levels), (Topics.INLET_FLOW, timing.flows)):
+                self.node.create_subscription(Float64, f"{namespace(tank)}/{topic}", ReceptionTimes(times), DATA_QOS)
+
+    def spin(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while True:
+            left = end - time.monotonic()
+            if left <= 0.0:
+                return
+            self.executor.spin_once(timeout_sec=min(left, WATCH_SPIN))
+
+    def flowing(self) -> int:
+        """How many tanks have published a flow."""
+        return sum(1 for t in self.timing.values() if t.flows)
+
+    def close(self) -> None:
+        self.node.destroy_node()
+        self.context.try_shutdown()
+
+
+# -- one fleet -------------------------------------------------------------------------------------
+
+class StopRequested(Exception):
+    """SIGINT or SIGTERM reached the fleet."""
+
+
+def distribution(values: Sequence[float]) -> dict:
+    import numpy as np
+
+    v = np.asarray(values, dtype=float)
+    if v.size == 0:
+        return {"n": 0, "p50": None, "p99": None, "max": None}
+    return {"n": int(v.size), "p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)),
+            "max": float(v.max())}
+
+
+class Fleet:
+    """The children of one fleet (see the module docstring)."""
+
+    def __init__(self, args: argparse.Namespace, tanks: int, env: dict[str, str], logdir: Path) -> None:
+        self.args, self.tanks = args, tanks
+        self.stack = Stack(logdir, env)
+        processes = args.processes or default_processes(tanks)
+        self.ranges = partition(tanks, processes) if args.nodes else []
+
+    def start(self) -> None:
+        nodes = ",".join(name for name, kinds in NODE_GROUPS.items() if set(kinds) <= set(self.args.nodes))
+        for part in self.ranges:
+            self.stack.spawn(f"fleet{self.tanks}_tanks{part.start}-{part[-1]}", [
+                sys.executable, "-m", "tank_bringup_scripts.fleet", "--worker", f"{part.start}-{part[-1]}",
+                "--mode", self.args.mode, "--nodes", nodes, "--executor", self.args.executor,
+                "--log-level", self.args.log_level])
+
+    def check(self, stop: dict) -> None:
+        if stop["signal"] is not None:
+            raise StopRequested(f"signal {signal.Signals(stop['signal']).name}")
+        dead = self.stack.dead()
+        if dead:
+            raise RuntimeError("; ".join(f"child '{c.name}' died (exit code {c.process.returncode}):\n{c.tail()}"
+                                         for c in dead))
+
+    def processes(self):
+        import psutil
+
+        return [psutil.Process(c.process.pid) for c in self.stack.children]
+
+    @staticmethod
+    def cpu_seconds(processes) -> float:
+        return sum(p.cpu_times().user + p.cpu_times().system for p in processes)
+
+    def stop(self) -> None:
+        Stack.stop(self.stack.children, time.monotonic() + STOP_TIMEOUT)
+
+
+def measure(args: argparse.Namespace, tanks: int, env: dict[str, str], logdir: Path, stop: dict) -> dict:
+    """Start a fleet of ``tanks``, watch it over its steady window, stop it; the figures."""
+    from tank_plant.model import load_tank_parameters
+
+    T_s = load_tank_parameters().T_s
+    watcher = Watcher(tanks, args.executor)
+    fleet = Fleet(args, tanks, env, logdir)
+    t0 = time.monotonic()
+    try:
+        fleet.start()
+        deadline = t0 + args.timeout
+        while watcher.flowing() < tanks:
+            fleet.check(stop)
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"only {watcher.flowing()} of {tanks} tanks published a flow within {args.timeout} s")
+            watcher.spin(WATCH_SPIN)
+        startup = time.monotonic() - t0
+        print(f"fleet of {tanks}: every tank flowing after {startup:.1f} s; warm-up {args.warmup:.0f} s, "
+              f"then {args.duration:.0f} s measured", flush=True)
+        end_warmup = time.monotonic() + args.warmup
+        while time.monotonic() < end_warmup:
+            fleet.check(stop)
+            watcher.spin(min(1.0, end_warmup - time.monotonic()))
+        processes = fleet.processes()
+        cpu_start, start, wall_start = fleet.cpu_seconds(processes), time.time(), time.monotonic()
+        while time.monotonic() < wall_start + args.duration:
+            fleet.check(stop)
+            watcher.spin(min(1.0, wall_start + args.duration - time.monotonic()))
+        cpu_end, end, window = fleet.cpu_seconds(processes), time.time(), time.monotonic() - wall_start
+        rss = [p.memory_info().rss for p in processes]
+        watcher.spin(DEADLINE_FRACTION * T_s)  # the flows of the last samples of the window
+        fleet.check(stop)
+    finally:
+        fleet.stop()
+        watcher.close()
+    results = {tank: judge_window(timing, start, end, T_s) for tank, timing in watcher.timing.items()}
+    samples = sum(r.samples for r in results.values())
+    missed = sum(len(r.missed) for r in results.values())
+    nominal_samples = tanks * window / T_s
+    return {
+        "tanks": tanks, "processes": len(fleet.ranges), "tanks_per_process": [len(r) for r in fleet.ranges],
+        "nodes": list(args.nodes), "mode": args.mode, "executor": args.executor, "sample_time_s": T_s,
+        "startup_s": startup, "warmup_s": args.warmup, "duration_s": window,
+        "samples": samples, "missed_samples": missed,
+        "missed_per_tank": {namespace(t): len(r.missed) for t, r in results.items()},
+        "missed_at": [{"tank": namespace(t), "window_s": round(w, 3), "what": what}
+                      for t, r in results.items() for w, what in r.missed][:MISSED_LISTED],
+        "latency_s": distribution([x for r in results.values() for x in r.latencies]),
+        "cpu_s": cpu_end - cpu_start, "cpu_cores": (cpu_end - cpu_start) / window,
+        "cpu_per_tank_sample_ms": 1e3 * (cpu_end - cpu_start) / nominal_samples,
+        "rss_total_mb": sum(rss) / MEGABYTE, "rss_per_tank_mb": sum(rss) / MEGABYTE / tanks,
+        "rss_per_process_mb": [r / MEGABYTE for r in rss],
+    }
+
+
+def summary(run: dict) -> str:
+    lat = run["latency_s"]
+    latency = f"{lat['p50'] * 1e3:.1f} / {lat['p99'] * 1e3:.1f} ms" if lat["n"] else "-"
+    return (f"fleet of {run['tanks']} ({run['mode']}, {run['processes']} processes, {run['executor']} executor): "
+            f"{run['missed_samples']} of {run['samples']} samples missed in {run['duration_s']:.0f} s; "
+            f"latency p50 / p99 {latency}; CPU {run['cpu_per_tank_sample_ms']:.2f} ms per tank-sample "
+            f"({run['cpu_cores']:.2f} cores); RSS {run['rss_total_mb']:.0f} MB ({run['rss_per_tank_mb']:.1f} MB per tank)")
+
+
+def run_only(args: argparse.Namespace, tanks: int, env: dict[str, str], logdir: Path, stop: dict) -> None:
+    """``--no-watch``: the nodes of the fleet until a signal."""
+    fleet = Fleet(args, tanks, env, logdir)
+    try:
+        fleet.start()
+        print(f"fleet of {tanks}: {len(fleet.ranges)} processes running {', '.join(args.nodes) or 'no nodes'}; "
+              "SIGINT or SIGTERM stops them", flush=True)
+        while True:
+            fleet.check(stop)
+            time.sleep(WATCH_SPIN)
+    finally:
+        fleet.stop()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="fleet", description=__doc__.splitlines()[0])
+    parser.add_argument("--tanks", type=parse_tanks, default=[1], metavar="K[,K...]",
+                        help="number of tanks, or a list of fleets to run one after the other (e.g. 20,50,100)")
+    parser.add_argument("--mode", choices=MODES, default="nmpc")
+    parser.add_argument("--duration", type=float, default=DEFAULT_DURATION,
+                        help="wall seconds of the steady window that is measured")
+    parser.add_argument("--warmup", type=float, default=DEFAULT_WARMUP,
+                        help="wall seconds from every tank's first flow to the window")
+    parser.add_argument("--domain-id", type=int,
+                        help=f"ROS_DOMAIN_ID (default: the environment's, else {DEFAULT_DOMAIN_ID})")
+    parser.add_argument("--processes", type=int,
+                        help="child processes the tanks are spread over (default: one per core, at most one per "
+                             f"{TANKS_PER_PROCESS} tanks)")
+    parser.add_argument("--json", type=Path, help="write the figures to this file")
+    parser.add_argument("--network-discovery", action="store_true",
+                        help="discover peers on the network too (default: localhost only)")
+    parser.add_argument("--nodes", type=parse_nodes, default=parse_nodes(ALL_NODES),
+                        help="the nodes to run here: all (default), none, or a list of "
+                             f"{', '.join(NODE_GROUPS)} (controllers with their reference publishers)")
+    parser.add_argument("--no-watch", action="store_true", help="run the nodes only, until SIGINT or SIGTERM")
+    parser.add_argument("--executor", choices=EXECUTORS, default="events",
+                        help="executor of each child: rclpy's EventsExecutor (default) or SingleThreadedExecutor")
+    parser.add_argument("--timeout", type=float, default=STARTUP_TIMEOUT,
+                        help="wall seconds allowed until every tank has published a flow")
+    parser.add_argument("--log-level", default="warn", help="ROS log level of the children's nodes")
+    parser.add_argument("--worker", help=argparse.SUPPRESS)  # FIRST-LAST: run as one child of a fleet
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.worker:
+        return run_worker(args)
+    if (args.processes is not None and args.processes < 1) or args.duration <= 0.0 or args.warmup < 0.0:
+        parser.error("--processes must be >= 1, --duration > 0 and --warmup >= 0")
+    env = stack_environment(args.domain_id, not args.network_discovery)
+    os.environ.update(env)  # the watcher joins the same domain
+    logdir = Path(tempfile.mkdtemp(prefix="tank_fleet_"))
+    stop = {"signal": None}
+
+    def on_signal(signum, _frame):
+        stop["signal"] = signum
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    runs, code = [], 0
+    try:
+        for tanks in args.tanks:
+            if args.no_watch:
+                run_only(args, tanks, env, logdir, stop)
+            else:
+                runs.append(measure(args, tanks, env, logdir, stop))
+                print(summary(runs[-1]), flush=True)
+    except StopRequested as exc:
+        print(f"fleet stopped: {exc}", file=sys.stderr, flush=True)
+        code = 130 if stop["signal"] == signal.SIGINT else 143
+    except (RuntimeError, TimeoutError) as exc:
+        print(f"fleet failed: {exc}", file=sys.stderr, flush=True)
+        code = 1
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    print(f"node logs: {logdir}", file=sys.stderr, flush=True)
+    if runs:
+        clean = [r["tanks"] for r in runs if r["missed_samples"] == 0]
+        report = {"runs": runs, "largest_k_with_0_missed": max(clean) if clean else None,
+                  "cpu_count": os.cpu_count()}
+        if len(runs) > 1:
+            print(f"largest K with 0 missed: {report['largest_k_with_0_missed']}", flush=True)
+        if args.json:
+            args.json.write_text(json.dumps(report, indent=2) + "\n")
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
