@@ -45,7 +45,7 @@ import osqp
 import scipy.sparse as sp
 
 from tank_mpc.base import RecedingHorizonController
-from tank_mpc.settings import MPCSettings, MPCSolution
+from tank_mpc.settings import OSQP_RHO, MPCSettings, MPCSolution, osqp_options
 from tank_plant.model import TankParameters, euler_step
 
 #: Rows of the QP per stage: dynamics, rate, level >=, level <=, input bound, slack >= 0.
@@ -97,8 +97,7 @@ class LTVMPC(RecedingHorizonController):
         self._solver = osqp.OSQP()
         self._solver.setup(
             self._P, self._q_template.copy(), self._A, self._l_template.copy(), self._u_template.copy(),
-            verbose=False, eps_abs=st.lmpc_tol, eps_rel=st.lmpc_tol, max_iter=st.lmpc_max_iter,
-            polishing=True, warm_starting=True, adaptive_rho=True,
+            **osqp_options(st),
         )
         self._nominal: np.ndarray | None = None  # optimal inputs of the last successful solve
         self._warm: tuple[np.ndarray, np.ndarray] | None = None  # its primal, dual solution
@@ -189,6 +188,7 @@ class LTVMPC(RecedingHorizonController):
     def _reset_solver(self) -> None:
         self._nominal = None
         self._warm = None
+        self._solver.update_settings(rho=OSQP_RHO)  # forget the rho adapted to earlier problems
         self._solver.warm_start(x=np.zeros(self._A.shape[1]), y=np.zeros(self._A.shape[0]))
 
     def nominal_inputs(self, u_prev: float) -> np.ndarray:

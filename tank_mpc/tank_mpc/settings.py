@@ -93,6 +93,22 @@ class MPCSettings(SettingsTable):
         return params.T_s / 2.0 if self.nmpc_time_budget == 0.0 else float(self.nmpc_time_budget)
 
 
+#: OSQP's step size rho at setup and after reset() (OSQP's default).
+OSQP_RHO = 0.1
+#: OSQP adapts rho every this many iterations (25 left an LTV problem unsolved after 20 000): a fixed count, where OSQP's default (0)
+#: adapts after a fraction of its measured setup time, which makes the iterations, and so
+#: the solution returned at the iteration limit, depend on the machine's load.
+OSQP_ADAPTIVE_RHO_INTERVAL = 50
+
+
+def osqp_options(settings: "MPCSettings") -> dict[str, Any]:
+    """The OSQP settings of the LMPC and the LTV MPC: tolerances and iteration limit of
+    ``settings``, polished, warm-started, rho adapted at a fixed interval (deterministic)."""
+    return dict(verbose=False, eps_abs=settings.lmpc_tol, eps_rel=settings.lmpc_tol, max_iter=settings.lmpc_max_iter,
+                polishing=True, warm_starting=True, adaptive_rho=True, rho=OSQP_RHO,
+                adaptive_rho_interval=OSQP_ADAPTIVE_RHO_INTERVAL)
+
+
 def load_mpc_settings(*paths: str | os.PathLike[str]) -> MPCSettings:
     return load_config(MPCSettings.from_mapping, "tank_mpc", "controller.yaml", paths)
 

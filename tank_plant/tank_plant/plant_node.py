@@ -276,14 +276,23 @@ class PlantNode(Node):
         """A controller and an estimator are connected, every publisher is matched with the
         subscriptions it has discovered, and the nodes named in ``lockstep.wait_for_subscribers``
         (e.g. the recorder) subscribe to every topic the plant publishes."""
-        if not (self.sub_command.get_publisher_count() > 0 and self.pub_level.get_subscription_count() > 0
-                and publishers_matched(self)):
+        if not (self.sub_command.get_publisher_count() > 0 and self._estimator_discovered() and publishers_matched(self)):
             return False
         for publisher in self._own_publishers():
             nodes = {info.node_name for info in self.get_subscriptions_info_by_topic(publisher.topic_name)}
             if any(name not in nodes for name in self.wait_for_subscribers):
                 return False
         return True
+
+    def _estimator_discovered(self) -> bool:
+        """A node subscribes to both the level and the applied inlet flow (an estimator needs
+        the two together; one of the nodes of ``lockstep.wait_for_subscribers``, a recorder or
+        a test's probe, does not count). Until both its subscriptions are discovered, the
+        first sample's flow could be lost to one that is not matched yet."""
+        def subscribers(publisher) -> set[tuple[str, str]]:
+            return {(i.node_namespace, i.node_name) for i in self.get_subscriptions_info_by_topic(publisher.topic_name)}
+        both = subscribers(self.pub_level) & subscribers(self.pub_applied)
+        return any(name not in self.wait_for_subscribers for _, name in both)
 
     def _own_publishers(self) -> list:
         return [p for p in (self.pub_level, self.pub_true_level, self.pub_applied, self.pub_diagnostics, self.pub_clock)

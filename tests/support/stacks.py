@@ -16,6 +16,7 @@ from std_msgs.msg import Float64
 
 from support.probe import Probe
 from support.processes import SUPPORT, NodeProcess, start_node, stop_all, wait_for
+from tank_bringup_scripts.run import LOCKSTEP_PATIENCE
 
 #: The nodes of one tank, in the order they are started (the plant last).
 STACK_NODES = ("reference_publisher", "estimator", "controller", "plant")
@@ -100,7 +101,11 @@ class LockstepStack:
                 "reference_publisher", env, logdir,
                 {"scenario.reference_times": times or [float(i) for i in range(len(levels))],
                  "scenario.reference_levels": [float(v) for v in levels]}, extra=extra("reference_publisher"))
-            self.processes["estimator"] = start_node("estimator", env, logdir, sim, extra=extra("estimator"))
+            # As in `run --clock lockstep`: no wall-clock wait of the estimator or the plant runs out
+            # on a loaded machine (a test that wants a short one sets it); the controller keeps its
+            # estimate_wait, with which it goes on when the estimator is gone.
+            self.processes["estimator"] = start_node("estimator", env, logdir, {**sim, "input_wait": LOCKSTEP_PATIENCE},
+                                                     extra=extra("estimator"))
             self.processes["controller"] = start_node("controller", env, logdir, {**sim, **(controller or {})},
                                                       extra=extra("controller"))
             self.probe = Probe(env)
@@ -113,7 +118,7 @@ class LockstepStack:
             # the plant starts once the probe subscribes to every topic it publishes: the probe sees every sample
             self.processes["plant"] = start_node(
                 "plant", env, logdir, {"clock_mode": "lockstep", "lockstep.wait_for_subscribers": [self.probe.node.get_name()],
-                                       **(plant or {})}, extra=extra("plant"))
+                                       "lockstep.step_timeout": LOCKSTEP_PATIENCE, **(plant or {})}, extra=extra("plant"))
             wait_for(lambda: self.samples() > 0, 60, "the plant to start")
         except BaseException:
             self.close()
