@@ -1,7 +1,8 @@
 """Every sample's flow on time, whatever the controller accepts or receives (real time,
 T_s = 2 s, separate node processes): a horizon of 400 samples (served by fatrop within the
 time budget), and a hostile reference client (one 100 000-point trajectory, then about
-15 000 setpoints a second: NaN, +-inf, out of range, valid). "On time": the flow of each
+15 000 setpoints a second: NaN, +-inf, out of range, valid; the trajectory again every
+4 s). "On time": the flow of each
 sample reaches the test's probe within T_s/2 of that sample's measured level, and no
 sample goes without a flow."""
 from __future__ import annotations
@@ -109,7 +110,8 @@ def test_flood_of_references_every_flow_on_time(ros_env, tmp_path):
     assert sent >= 0.5 * FLOOD_RATE * FLOOD_SECONDS, "the flood was not a flood: the test tests nothing"
     assert len(delays) >= FLOOD_SECONDS / T_S - 1 and all(d is not None and d <= DEADLINE for d in delays), delays
     assert all(Q_MIN <= u <= Q_MAX for u in flows)
-    # the controller refused the trajectory unread (its log says so) and counted the bad setpoints
-    log = "".join(p.output() for p in stack)
-    assert "rejected reference trajectory" in log and "more than the" in log, log[-3000:]
+    # the trajectory never took effect (refused unread: more than 10 000 points), and the bad
+    # setpoints were counted; the log's rejections are throttled to one a second, so the
+    # flood's may hide the trajectory's
+    assert not any(s.get("reference_source") == f"trajectory ({FLOOD_POINTS} points)" for s in statuses)
     assert max(int(s.get("references_rejected", 0)) for s in statuses) > 0

@@ -1,9 +1,10 @@
 """A hostile or buggy reference client, in its own process:
 
 ``python tests/support/flood.py NAMESPACE POINTS RATE SECONDS`` publishes, once the
-controller's reference subscriptions are matched, one ``reference_trajectory`` of POINTS
-points (levels 0.5 m, one a second), then for SECONDS wall seconds ``setpoint`` messages at
-about RATE a second, cycling through NaN, +inf, -inf, a level above the tank, a negative
+controller's reference subscriptions are matched, a ``reference_trajectory`` of POINTS
+points (levels 0.5 m, one a second), again every TRAJECTORY_PERIOD s (a publisher that has
+matched a subscription may send before that subscription has matched it: a single one can
+be lost), and for SECONDS wall seconds ``setpoint`` messages at about RATE a second, cycling through NaN, +inf, -inf, a level above the tank, a negative
 level and a valid level (0.8 m). Prints "flood start", then "flood done N ELAPSED" with the
 number of setpoints sent.
 """
@@ -25,6 +26,8 @@ from tank_plant.ros.names import COMMAND_QOS, Topics
 VALUES = (math.nan, math.inf, -math.inf, 99.0, -1.0, 0.8)
 #: Setpoints published between two checks of the pace.
 BATCH = 250
+#: The trajectory goes out again every this many seconds [s].
+TRAJECTORY_PERIOD = 4.0
 
 
 def trajectory(points: int) -> JointTrajectory:
@@ -43,10 +46,13 @@ def main(argv: list[str]) -> int:
         while pub_trajectory.get_subscription_count() == 0 or pub_setpoint.get_subscription_count() == 0:
             rclpy.spin_once(node, timeout_sec=0.02)
         print("flood start", flush=True)
-        pub_trajectory.publish(trajectory(points))
-        start, sent = time.monotonic(), 0
+        big = trajectory(points)
+        start, sent, trajectories = time.monotonic(), 0, 0
         messages = [Float64(data=v) for v in VALUES]
         while time.monotonic() - start < seconds:
+            if time.monotonic() - start >= trajectories * TRAJECTORY_PERIOD:
+                pub_trajectory.publish(big)
+                trajectories += 1
             for _ in range(BATCH):
                 pub_setpoint.publish(messages[sent % len(messages)])
                 sent += 1
