@@ -81,8 +81,17 @@ def _watch(echo: Echo, tanks: int, alive) -> tuple[float, float]:
     return start, end
 
 
-def _descendants(process: NodeProcess) -> list[psutil.Process]:
-    return psutil.Process(process.pid).children(recursive=True)
+def _workers(process: NodeProcess) -> list[psutil.Process]:
+    """The fleet's children once they run the worker (exec'd: until then a forked child has
+    neither the worker's command line nor its own session)."""
+    out = []
+    for child in psutil.Process(process.pid).children(recursive=True):
+        try:
+            if "--worker" in child.cmdline():
+                out.append(child)
+        except psutil.NoSuchProcess:
+            pass
+    return out
 
 
 def test_fleet_judges_each_sample():
@@ -94,7 +103,7 @@ def test_fleet_judges_each_sample():
     flows = [-T_S + 1.5, 0.01, T_S + 0.6 * T_S, 2 * T_S + 0.02, 4 * T_S + 0.03]  # 5*T_s: no flow
     result = judge_window(TankTiming(levels, flows), 0.0, 6 * T_S, T_S)
     assert result.samples == 6
-    assert [round(w / T_S, 6) for w, _ in result.missed] == [1.0, 2.0, 5.0], result.missed
+    assert [round(w / T_S, 6) for w, _ in result.missed] == [1.0, 3.0, 5.0], result.missed
     assert sorted(round(x, 6) for x in result.latencies) == sorted(round(x, 6) for x in (0.01, 0.6 * T_S, 0.02, 0.03))
 
 
@@ -109,8 +118,8 @@ def test_fleet_on_one_machine(ros_env, tmp_path):
         fleet = _fleet(["--tanks", str(tanks), "--processes", "2", "--warmup", str(WARMUP),
                         "--duration", str(WINDOW + T_S), "--json", str(report),
                         "--domain-id", ros_env["ROS_DOMAIN_ID"]], ros_env, tmp_path / "fleet.log")
-        wait_for(lambda: len(_descendants(fleet)) == 2 or not fleet.alive(), 30, "the fleet's two children")
-        children = _descendants(fleet)
+        wait_for(lambda: len(_workers(fleet)) == 2 or not fleet.alive(), 30, "the fleet's two children")
+        children = _workers(fleet)
         assert [c.cmdline()[0] for c in children] == [sys.executable] * 2
         assert all(os.getpgid(c.pid) == c.pid for c in children), "each child in its own process group"
         start, end = _watch(echo, tanks, fleet.alive)
@@ -126,6 +135,7 @@ def test_fleet_on_one_machine(ros_env, tmp_path):
     assert run["samples"] >= tanks * int(WINDOW / T_S)
     assert run["latency_s"]["p99"] < T_S / 2
     assert run["cpu_per_tank_sample_ms"] > 0 and run["rss_per_tank_mb"] > 0
+    assert run["children_exit_codes"] == [0, 0], "the children stopped by themselves on SIGINT"
     print(f"fleet of {tanks}: latency p50 {run['latency_s']['p50'] * 1e3:.1f} ms, p99 "
           f"{run['latency_s']['p99'] * 1e3:.1f} ms, CPU {run['cpu_per_tank_sample_ms']:.1f} ms per tank-sample, "
           f"RSS {run['rss_per_tank_mb']:.0f} MB per tank")
@@ -189,9 +199,9 @@ def test_fleet_over_three_hosts(ros_env, tmp_path):
                                   tmp_path / f"{name}.log", prefix=["ip", "netns", "exec", netns[name]])
         echo = _echo(tanks, dict(ros_env, ROS_AUTOMATIC_DISCOVERY_RANGE="SUBNET",
                                  ROS_STATIC_PEERS=";".join(addresses.values())), tmp_path / "echo.log")
-        wait_for(lambda: all(len(_descendants(f)) == 1 for f in fleets.values()) or
+        wait_for(lambda: all(len(_workers(f)) == 1 for f in fleets.values()) or
                  not all(f.alive() for f in fleets.values()), 30, "each host's fleet child")
-        children = {name: _descendants(f) for name, f in fleets.items()}
+        children = {name: _workers(f) for name, f in fleets.items()}
         start, end = _watch(echo, tanks, lambda: all(f.alive() for f in fleets.values()))
         for name, f in fleets.items():
             environ = children[name][0].environ()

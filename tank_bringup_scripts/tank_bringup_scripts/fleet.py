@@ -7,9 +7,11 @@ runs K tanks in the namespaces /tank1 ... /tankK on the wall clock (the plant in
 one per core, at most one per TANKS_PER_PROCESS tanks), each child one executor with the
 ordinary node classes (separate rclpy nodes; rclpy's EventsExecutor unless ``--executor
 single``, which costs several times the CPU: it rebuilds its wait set of every entity
-of every node on each wake-up). The children run with
-this Python, each in its own process group, and get SIGINT when this process dies;
-SIGINT or SIGTERM here stops all of them (SIGKILL after STOP_TIMEOUT s).
+of every node on each wake-up). The nodes have no parameter services, /rosout or type
+description service unless ``--parameter-services`` (see :func:`node_factories`). The
+children run with this Python, each in its own process group, and get SIGINT when this
+process dies; SIGINT or SIGTERM here stops all of them (SIGKILL for those still running
+after STOP_TIMEOUT s plus STOP_TIME_PER_TANK s per tank of the largest child).
 
 A watcher in this process (outside the fleet) subscribes to every /tankN/level and
 /tankN/inlet_flow. Once every tank has published a flow and ``--warmup`` seconds have
@@ -63,15 +65,20 @@ ALL_NODES, NO_NODES = "all", "none"
 NODE_ORDER = ("reference_publisher", "estimator", "controller", "plant")
 EXECUTORS = ("events", "single")
 #: Default number of children: one per core, but none for fewer than this many tanks (on this
-#: 2-core machine 50 tanks take about a third of a core in one child; a child costs ~140 MB).
+#: 2-core machine 50 tanks take a fifth of a core in one child, which has about 135 MB of RSS
+#: plus 3.6 MB per tank).
 TANKS_PER_PROCESS = 50
 #: Wall seconds the steady window lasts by default, and the warm-up before it.
 DEFAULT_DURATION = 60.0
 DEFAULT_WARMUP = 10.0
 #: Wall seconds allowed until every tank has published its first flow.
 STARTUP_TIMEOUT = 300.0
-#: Wall seconds from the stop request until every child is gone (SIGKILL for the rest).
+#: Wall seconds from the stop request until every child is gone (SIGKILL for the rest), plus
+#: STOP_TIME_PER_TANK for each tank of the largest child (100 tanks in one child took 7 s).
 STOP_TIMEOUT = 10.0
+STOP_TIME_PER_TANK = 0.15
+#: rclpy's parameter that switches a node's type description service on or off.
+START_TYPE_DESCRIPTION_SERVICE = "start_type_description_service"
 #: A flow is on time if it is received within this fraction of T_s after its sample's level.
 DEADLINE_FRACTION = 0.5
 #: Levels further apart than this many sample times mean that samples in between never came.
@@ -131,10 +138,16 @@ def partition(tanks: int, processes: int) -> list[range]:
 
 # -- the child: several tanks' nodes in one executor ------------------------------------------
 
-def node_factories(tanks: Iterable[int], kinds: Sequence[str], mode: str) -> list:
+def node_factories(tanks: Iterable[int], kinds: Sequence[str], mode: str, parameter_services: bool = False) -> list:
     """One factory per node: each tank's nodes of ``kinds`` in its namespace, kind by kind and
     the plants last, so that every plant starts its clock just before the executor spins (a
-    plant built while the other tanks' nodes are built would go without commands meanwhile)."""
+    plant built while the other tanks' nodes are built would go without commands meanwhile).
+
+    Without ``parameter_services`` the nodes have no parameter services, no /rosout publisher
+    and no type description service (their log goes to the child's log file): 7 services and
+    a publisher less per node, about half of its DDS endpoints. All nodes of a process share
+    one DDS participant, where creating or deleting an endpoint costs more the more endpoints
+    it has: 50 tanks in one process were torn down in 1.2 s so, in 15 s with the services."""
     from rclpy.parameter import Parameter
 
     from tank_bringup_scripts.reference_publisher import ReferencePublisher
@@ -145,7 +158,10 @@ def node_factories(tanks: Iterable[int], kinds: Sequence[str], mode: str) -> lis
     classes = {"reference_publisher": ReferencePublisher, "estimator": EstimatorNode,
                "controller": ControllerNode, "plant": PlantNode}
     overrides = {"plant": [Parameter("clock_mode", value="realtime")], "controller": [Parameter("mode", value=mode)]}
-    return [partial(classes[kind], namespace=namespace(tank), parameter_overrides=overrides.get(kind, []))
+    options = {} if parameter_services else {"start_parameter_services": False, "enable_rosout": False}
+    lean = [] if parameter_services else [Parameter(START_TYPE_DESCRIPTION_SERVICE, value=False)]
+    return [partial(classes[kind], namespace=namespace(tank), parameter_overrides=overrides.get(kind, []) + lean,
+                    **options)
             for kind in NODE_ORDER if kind in kinds for tank in tanks]
 
 
@@ -164,7 +180,7 @@ def run_worker(args: argparse.Namespace) -> int:
     from tank_plant.ros.runner import run_nodes
 
     first, last = (int(v) for v in args.worker.split("-"))
-    return run_nodes(node_factories(range(first, last + 1), args.nodes, args.mode),
+    return run_nodes(node_factories(range(first, last + 1), args.nodes, args.mode, args.parameter_services),
                      ["--ros-args", "--log-level", args.log_level], executor_class=executor_class(args.executor))
 
 
@@ -191,8 +207,10 @@ class WindowResult:
 
 def judge_window(timing: TankTiming, start: float, end: float, T_s: float) -> WindowResult:
     """The samples whose level came in [start, end): on time if a flow came within
-    DEADLINE_FRACTION*T_s after the level; levels that never came (gaps longer than
-    GAP_FACTOR*T_s between levels, from ``start`` and up to ``end``) count as missed."""
+    DEADLINE_FRACTION*T_s after the level. A level that never came (a gap of more than
+    GAP_FACTOR*T_s between levels, or none after the last one) is missed at the time it was
+    due, t_a + j*T_s, if that lies in [start, end - T_s/2) (a level due in the last half
+    sample may come after the window)."""
     levels = sorted(timing.levels)
     flows = sorted(timing.flows)
     deadline = DEADLINE_FRACTION * T_s
@@ -206,14 +224,15 @@ def judge_window(timing: TankTiming, start: float, end: float, T_s: float) -> Wi
                 missed.append((t - start, f"flow {flows[i] - t:.3f} s after the level"))
         else:
             missed.append((t - start, f"no flow within {T_s} s of the level"))
-    before = [t for t in levels if t < start]
-    marks = ([before[-1]] if before else [start - T_s / 2]) + inside + [end + T_s / 2]
-    never = 0
-    for a, b in zip(marks, marks[1:]):
+    due = []  # when the levels that never came were due
+    for a, b in zip(levels, levels[1:]):
         if b - a > GAP_FACTOR * T_s:
-            never += round((b - a) / T_s) - 1
-            missed += [(a - start, f"no level for {b - a:.3f} s")] * (round((b - a) / T_s) - 1)
-    return WindowResult(len(inside) + never, latencies, sorted(missed))
+            due += [a + j * T_s for j in range(1, round((b - a) / T_s))]
+    last = levels[-1] if levels else start - T_s
+    due += [last + j * T_s for j in range(1, math.ceil((end - last) / T_s) + 1)]
+    never = [t for t in due if start <= t < end - T_s / 2]
+    missed += [(t - start, "no level") for t in never]
+    return WindowResult(len(inside) + len(never), latencies, sorted(missed))
 
 
 class ReceptionTimes:
@@ -282,6 +301,12 @@ class StopRequested(Exception):
     """SIGINT or SIGTERM reached the fleet."""
 
 
+def cpu_seconds(process) -> float:
+    """User + system CPU time [s] of a psutil process (all its threads)."""
+    times = process.cpu_times()
+    return times.user + times.system
+
+
 def distribution(values: Sequence[float]) -> dict:
     import numpy as np
 
@@ -307,7 +332,7 @@ class Fleet:
             self.stack.spawn(f"fleet{self.tanks}_tanks{part.start}-{part[-1]}", [
                 sys.executable, "-m", "tank_bringup_scripts.fleet", "--worker", f"{part.start}-{part[-1]}",
                 "--mode", self.args.mode, "--nodes", nodes, "--executor", self.args.executor,
-                "--log-level", self.args.log_level])
+                "--log-level", self.args.log_level, *(["--parameter-services"] if self.args.parameter_services else [])])
 
     def check(self, stop: dict) -> None:
         if stop["signal"] is not None:
@@ -322,12 +347,9 @@ class Fleet:
 
         return [psutil.Process(c.process.pid) for c in self.stack.children]
 
-    @staticmethod
-    def cpu_seconds(processes) -> float:
-        return sum(p.cpu_times().user + p.cpu_times().system for p in processes)
-
     def stop(self) -> None:
-        Stack.stop(self.stack.children, time.monotonic() + STOP_TIMEOUT)
+        largest = max((len(r) for r in self.ranges), default=0)
+        Stack.stop(self.stack.children, time.monotonic() + STOP_TIMEOUT + STOP_TIME_PER_TANK * largest)
 
 
 def measure(args: argparse.Namespace, tanks: int, env: dict[str, str], logdir: Path, stop: dict) -> dict:
@@ -354,18 +376,21 @@ def measure(args: argparse.Namespace, tanks: int, env: dict[str, str], logdir: P
             fleet.check(stop)
             watcher.spin(min(1.0, end_warmup - time.monotonic()))
         processes = fleet.processes()
-        cpu_start, start, wall_start = fleet.cpu_seconds(processes), time.time(), time.monotonic()
+        cpu_start, start, wall_start = [cpu_seconds(p) for p in processes], time.time(), time.monotonic()
         while time.monotonic() < wall_start + args.duration:
             fleet.check(stop)
             watcher.spin(min(1.0, wall_start + args.duration - time.monotonic()))
-        cpu_end, end, window = fleet.cpu_seconds(processes), time.time(), time.monotonic() - wall_start
+        cpu_end, end, window = [cpu_seconds(p) for p in processes], time.time(), time.monotonic() - wall_start
         rss = [p.memory_info().rss for p in processes]
         watcher.spin(DEADLINE_FRACTION * T_s)  # the flows of the last samples of the window
         fleet.check(stop)
     finally:
+        stop_start = time.monotonic()
         fleet.stop()
+        stopped = time.monotonic() - stop_start
         watcher.close()
     results = {tank: judge_window(timing, start, end, T_s) for tank, timing in watcher.timing.items()}
+    cpu = [b - a for a, b in zip(cpu_start, cpu_end)]
     samples = sum(r.samples for r in results.values())
     missed = sum(len(r.missed) for r in results.values())
     nominal_samples = tanks * window / T_s
@@ -378,10 +403,12 @@ def measure(args: argparse.Namespace, tanks: int, env: dict[str, str], logdir: P
         "missed_at": [{"tank": namespace(t), "window_s": round(w, 3), "what": what}
                       for t, r in results.items() for w, what in r.missed][:MISSED_LISTED],
         "latency_s": distribution([x for r in results.values() for x in r.latencies]),
-        "cpu_s": cpu_end - cpu_start, "cpu_cores": (cpu_end - cpu_start) / window,
-        "cpu_per_tank_sample_ms": 1e3 * (cpu_end - cpu_start) / nominal_samples,
+        "cpu_s": sum(cpu), "cpu_cores": sum(cpu) / window, "cpu_cores_per_process": [c / window for c in cpu],
+        "cpu_per_tank_sample_ms": 1e3 * sum(cpu) / nominal_samples,
         "rss_total_mb": sum(rss) / MEGABYTE, "rss_per_tank_mb": sum(rss) / MEGABYTE / tanks,
         "rss_per_process_mb": [r / MEGABYTE for r in rss],
+        # after the stop request: 0 = the child stopped by itself, -9 = killed (Fleet.stop)
+        "stop_s": stopped, "children_exit_codes": [c.process.returncode for c in fleet.stack.children],
     }
 
 
@@ -431,6 +458,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-watch", action="store_true", help="run the nodes only, until SIGINT or SIGTERM")
     parser.add_argument("--executor", choices=EXECUTORS, default="events",
                         help="executor of each child: rclpy's EventsExecutor (default) or SingleThreadedExecutor")
+    parser.add_argument("--parameter-services", action="store_true",
+                        help="give every node its parameter services, /rosout and type description service "
+                             "(ros2 param set /tankN/controller mode lmpc), at the cost of start-up and shut-down time")
     parser.add_argument("--timeout", type=float, default=STARTUP_TIMEOUT,
                         help="wall seconds allowed until every tank has published a flow")
     parser.add_argument("--log-level", default="warn", help="ROS log level of the children's nodes")

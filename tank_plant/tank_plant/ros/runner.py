@@ -44,10 +44,6 @@ def run_node(factory: Callable[[], Node], args: list[str] | None = None,
     return run_nodes([factory], args, drain)
 
 
-def _interrupt(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt
-
-
 #: With ``drain``: after a signal, messages already received are handled until none
 #: has come for this long [s] (at most DRAIN_LIMIT s).
 DRAIN_IDLE = 0.2
@@ -60,26 +56,30 @@ def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = 
     """Create the nodes, compose them in one executor (``executor_class()``), spin until
     Ctrl-C, SIGTERM or shutdown.
 
-    Spins with a short timeout so that a signal always ends the loop. A signal does
-    not shut ROS down at once: every publisher first gets up to ``ACK_WAIT`` seconds
-    for its subscribers to acknowledge what it sent (so a recorder gets the last
-    samples), and with ``drain`` (the recorder: a count of the messages it has
-    handled) the messages already delivered are handled, until the count stops
-    growing. A node that cannot start (a bad parameter file, a missing security
-    enclave) prints why and the function returns 2."""
+    Spins with a short timeout so that a signal always ends the loop, after the callback
+    in progress (a signal is never raised inside a callback, where rclpy's EventsExecutor
+    would log it as the callback's failure). A signal does not shut ROS down at once:
+    every publisher first gets up to ``ACK_WAIT`` seconds for its subscribers to
+    acknowledge what it sent (so a recorder gets the last samples), and with ``drain``
+    (the recorder: a count of the messages it has handled) the messages already delivered
+    are handled, until the count stops growing. A node that cannot start (a bad parameter
+    file, a missing security enclave) prints why and the function returns 2."""
     factories = list(factories)
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:  # noqa: BLE001 - e.g. an unreadable --params-file
         print(f"[FATAL] cannot start: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
         return 2
-    deferred: list[int] = []  # a signal while the nodes are built ends the run once they are
+    deferred: list[int] = []  # signals received: they end the run between two turns of the executor
 
     def defer(signum: int, frame: Any) -> None:
         deferred.append(signum)
 
-    signal.signal(signal.SIGINT, defer)
-    signal.signal(signal.SIGTERM, defer)
+    def catch_signals() -> None:
+        signal.signal(signal.SIGINT, defer)
+        signal.signal(signal.SIGTERM, defer)
+
+    catch_signals()
     nodes: list[Node] = []
     code = 0
     try:
@@ -88,12 +88,11 @@ def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = 
         executor = executor_class()
         for node in nodes:
             executor.add_node(node)
-        signal.signal(signal.SIGINT, _interrupt)
-        signal.signal(signal.SIGTERM, _interrupt)
+        catch_signals()  # again: an executor may install handlers of its own
+        while rclpy.ok() and not deferred:
+            executor.spin_once(timeout_sec=0.1)
         if deferred:
             raise KeyboardInterrupt
-        while rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
