@@ -31,9 +31,20 @@ u_k = q_span * v_u (q_span = q_max - q_min), as in the LMPC::
 
 P is constant (the weights only). The sparsity of A is fixed when the controller is
 built (``setup`` once): every sample only the 2N - 1 entries that hold A_k and B_k
-(``Ax``, at indices found once) and the vectors q, l, u change. The solution is
-polished and OSQP is warm-started from the previous primal-dual solution shifted by
-one stage. Solver limits are the LMPC's (``lmpc.max_iterations``, ``lmpc.tolerance``).
+and the vectors q, l, u change.
+
+Steps 1-3 and the QP data are one CasADi function of the sample,
+:meth:`LTVMPC.qp_data_function`: (x_0, u_{-1}, d, r_0..r_{N-1}, the last plan) ->
+(all values of A in OSQP's order ``Ax``, q, l, u, the linearisation, the part of the
+cost that does not depend on v, whether the linearisation is finite). It calls
+:attr:`LTVMPC.linearisation` (so the linear model stays the AD derivative of
+:func:`euler_step`) and is compiled with the machine's C compiler
+(:mod:`tank_mpc.compiled`, cached per user; in-process where there is no compiler),
+with input and output buffers allocated once: a sample writes x_0, u_{-1}, d, r into
+the input buffer, calls it and hands the output buffers to OSQP as they are. The new
+A forces one refactorisation of OSQP's KKT matrix a sample. The solution is polished
+and OSQP is warm-started from the previous primal-dual solution shifted by one stage.
+Solver limits are the LMPC's (``lmpc.max_iterations``, ``lmpc.tolerance``).
 """
 from __future__ import annotations
 
@@ -45,6 +56,7 @@ import osqp
 import scipy.sparse as sp
 
 from tank_mpc.base import RecedingHorizonController
+from tank_mpc.compiled import CompiledFunction, load_compiled
 from tank_mpc.settings import OSQP_RHO, MPCSettings, MPCSolution, osqp_options
 from tank_plant.model import TankParameters, euler_step
 
@@ -52,6 +64,10 @@ from tank_plant.model import TankParameters, euler_step
 ROWS_PER_STAGE = 6
 #: Variables of the QP per stage: u_k (scaled), x_{k+1}, s_{k+1}.
 VARIABLES_PER_STAGE = 3
+#: Leading entries of the QP data function's input: x_0, u_{-1}, d (then r_0..r_{N-1}, the plan).
+SAMPLE_DATA = 3
+#: The largest finite double: |z| <= FLOAT_MAX is false exactly for z = +-inf and NaN.
+FLOAT_MAX = float(np.finfo(float).max)
 
 
 def euler_linearisation(params: TankParameters, N: int) -> ca.Function:
@@ -70,6 +86,21 @@ def euler_linearisation(params: TankParameters, N: int) -> ca.Function:
                        ["x0", "ubar", "d"], ["xbar", "A", "B"])
 
 
+class _InProcess:
+    """The buffer interface of :class:`~tank_mpc.compiled.CompiledFunction` around an
+    in-process CasADi function (where there is no C compiler)."""
+
+    def __init__(self, function: ca.Function) -> None:
+        self._function = function
+        self.inputs = [np.zeros(function.sparsity_in(i).numel()) for i in range(function.n_in())]
+        self.outputs = [np.zeros(function.sparsity_out(i).numel()) for i in range(function.n_out())]
+
+    def __call__(self) -> int:
+        for out, value in zip(self.outputs, self._function(*self.inputs)):
+            out[:] = np.asarray(value, dtype=float).ravel()
+        return 0
+
+
 class LTVMPC(RecedingHorizonController):
     """Successive-linearisation (LTV) MPC (see the module docstring)."""
 
@@ -82,7 +113,7 @@ class LTVMPC(RecedingHorizonController):
         self._iu, self._ix, self._isl = (np.arange(j, n, VARIABLES_PER_STAGE) for j in range(3))
         self.linearisation = euler_linearisation(params, N)
         # The same function with one input vector (x_0, ubar, d) and one output vector
-        # (xbar, A, B): a third less call overhead from Python than three of each.
+        # (xbar, A, B), for :meth:`linearise`.
         packed_in = ca.SX.sym("x0_ubar_d", N + 2)
         packed_out = self.linearisation(packed_in[0], packed_in[1:N + 1].T, packed_in[N + 1])
         self._packed_linearisation = ca.Function("euler_linearisation_packed", [packed_in],
@@ -94,15 +125,21 @@ class LTVMPC(RecedingHorizonController):
         self._P = self._cost_matrix()
         self._A, self._iA, self._iB = self._constraint_matrix()
         self._templates()
+        self._fn: CompiledFunction | _InProcess = self._load(self.qp_data_function())
+        self._data = self._fn.inputs[0]  # x_0, u_{-1}, d, r_0..r_{N-1}, the last plan
+        self._r = slice(SAMPLE_DATA, SAMPLE_DATA + N)
+        self._plan = self._data[SAMPLE_DATA + N:]  # a view: the plan is written in place
+        self._Ax, self._qv, self._lv, self._uv, self._lin, self._scalars = self._fn.outputs
         self._solver = osqp.OSQP()
         self._solver.setup(
             self._P, self._q_template.copy(), self._A, self._l_template.copy(), self._u_template.copy(),
             **osqp_options(st),
         )
-        self._nominal: np.ndarray | None = None  # optimal inputs of the last successful solve
-        self._warm: tuple[np.ndarray, np.ndarray] | None = None  # its primal, dual solution
-        #: The linearisation of the last sample: xbar_0..xbar_N, ubar, A_k, B_k.
-        self.last_linearisation: dict[str, np.ndarray] = {}
+        self._planned = False  # the plan buffer holds the optimal inputs of the last successful solve
+        self._linearised = False  # the linearisation buffer holds a sample's
+        self._warm = False  # the warm-start buffers hold the last solution, shifted
+        self._x_warm = np.zeros(n)
+        self._y_warm = np.zeros(ROWS_PER_STAGE * N)
 
     # -- constant structure ----------------------------------------------------------------
     def _cost_matrix(self) -> sp.csc_matrix:
@@ -178,6 +215,58 @@ class LTVMPC(RecedingHorizonController):
         self._u_template = np.tile([0.0, st.dq_max, inf, st.h_max, p.q_max, inf], N)
         self._dyn_rows = np.arange(0, ROWS_PER_STAGE * N, ROWS_PER_STAGE)
 
+    def qp_data_function(self) -> ca.Function:
+        r"""``(x_0, u_{-1}, d, r_0..r_{N-1}, plan_0..plan_{N-1}) -> (Ax, q, l, u, lin, scalars)``:
+        the QP data of a sample (module docstring) from its data and the last plan (the
+        clipped optimal inputs [m^3/s] of the last solve, or u_{-1} N times), with
+        ubar = (plan_1, ..., plan_{N-1}, plan_{N-1}) and the linearisation of
+        :attr:`linearisation` along it:
+
+        * ``Ax``: the values of A (scaled) in the order of ``A.data``, -A_k and -B_k*q_span
+          in the dynamics rows, the constant entries elsewhere;
+        * ``q``: 0 but -2*Q_x*r_k on x_k (k = 1..N-1), -2*Q_u*q_span*u_{-1} on u_0, rho_1 on s_k;
+        * ``l``, ``u``: c_k = f_k - A_k xbar_k - B_k ubar_k (c_0 = f_0 - B_0 ubar_0) on the
+          dynamics rows, dq_min + u_{-1}, dq_max + u_{-1} on the k = 0 rate row, the bounds elsewhere;
+        * ``lin``: xbar_0..xbar_N [m], ubar [m^3/s], A_0..A_{N-1} [-], B_0..B_{N-1} [s/m^2];
+        * ``scalars``: the cost terms without v, Q_x*(x_0 - r_0)^2 + Q_x*sum_{k=1}^{N-1} r_k^2
+          + Q_u*u_{-1}^2, and 1 if all A_k, B_k, c_k are finite, else 0.
+        """
+        N, st = self.N, self.settings
+        data = ca.SX.sym("data", SAMPLE_DATA + 2 * N)
+        x0, u_prev, d = data[0], data[1], data[2]
+        r, plan = data[SAMPLE_DATA:SAMPLE_DATA + N], data[SAMPLE_DATA + N:]
+        ubar = ca.vertcat(plan[1:], plan[N - 1])
+        xbar, A_k, B_k = (v.T for v in self.linearisation(x0, ubar.T, d))  # xbar_1..xbar_N
+        c = xbar - A_k * ca.vertcat(x0, xbar[:N - 1]) - B_k * ubar
+        c[0] += A_k[0] * x0  # x_0 = xbar_0 is data: c_0 = f_0 - B_0 ubar_0
+        Ax = [ca.SX(value) for value in self._A.data]
+        for k in range(1, N):
+            Ax[self._iA[k - 1]] = -A_k[k]
+        for k in range(N):
+            Ax[self._iB[k]] = -B_k[k] * self._q_span
+        q = [ca.SX(value) for value in self._q_template]
+        for k in range(N - 1):
+            q[self._ix[k]] = self._q_ref_gain * r[k + 1]
+        q[self._iu[0]] = self._q_rate_gain * u_prev
+        lower = [ca.SX(value) for value in self._l_template]
+        upper = [ca.SX(value) for value in self._u_template]
+        for k, row in enumerate(self._dyn_rows):
+            lower[row] = upper[row] = c[k]
+        lower[1] = st.dq_min + u_prev
+        upper[1] = st.dq_max + u_prev
+        constant = st.Q_x * ((x0 - r[0]) ** 2 + ca.sumsqr(r[1:])) + st.Q_u * u_prev ** 2
+        finite = ca.logic_all(ca.fabs(ca.vertcat(A_k, B_k, c)) <= FLOAT_MAX)
+        return ca.Function("ltv_qp_data", [data],
+                           [ca.vertcat(*Ax), ca.vertcat(*q), ca.vertcat(*lower), ca.vertcat(*upper),
+                            ca.vertcat(x0, xbar, ubar, A_k, B_k), ca.vertcat(constant, finite)],
+                           ["data"], ["Ax", "q", "l", "u", "lin", "scalars"])
+
+    @staticmethod
+    def _load(function: ca.Function) -> CompiledFunction | _InProcess:
+        """``function`` compiled (cached), else in-process."""
+        compiled = load_compiled(function)
+        return _InProcess(function) if compiled is None else compiled
+
     # -- per sample ------------------------------------------------------------------------
     def predict(self, x0: float, inputs: np.ndarray, d: float) -> np.ndarray:
         levels = [x0]
@@ -186,16 +275,16 @@ class LTVMPC(RecedingHorizonController):
         return np.array(levels)
 
     def _reset_solver(self) -> None:
-        self._nominal = None
-        self._warm = None
+        self._planned = False
+        self._warm = False
         self._solver.update_settings(rho=OSQP_RHO)  # forget the rho adapted to earlier problems
         self._solver.warm_start(x=np.zeros(self._A.shape[1]), y=np.zeros(self._A.shape[0]))
 
     def nominal_inputs(self, u_prev: float) -> np.ndarray:
         """ubar of this sample: the last optimal inputs shifted by one sample, or u_{-1} held."""
-        if self._nominal is None:
+        if not self._planned:
             return np.full(self.N, u_prev)
-        return np.append(self._nominal[1:], self._nominal[-1])
+        return np.append(self._plan[1:], self._plan[-1])
 
     def linearise(self, x0: float, ubar: np.ndarray, d: float) -> dict[str, np.ndarray]:
         """xbar_0..xbar_N, A_0..A_{N-1}, B_0..B_{N-1} along ``ubar`` from ``x0`` with ``d``."""
@@ -203,64 +292,59 @@ class LTVMPC(RecedingHorizonController):
         xbar, A, B = out[: self.N], out[self.N: 2 * self.N], out[2 * self.N:]
         return {"xbar": np.concatenate(([x0], xbar)), "ubar": np.asarray(ubar, dtype=float), "A": A, "B": B}
 
+    @property
+    def last_linearisation(self) -> dict[str, np.ndarray]:
+        """The linearisation of the last sample (empty before the first): xbar_0..xbar_N,
+        ubar, A_k, B_k (copies)."""
+        if not self._linearised:
+            return {}
+        N, lin = self.N, self._lin
+        return {"xbar": lin[:N + 1].copy(), "ubar": lin[N + 1:2 * N + 1].copy(),
+                "A": lin[2 * N + 1:3 * N + 1].copy(), "B": lin[3 * N + 1:].copy()}
+
     def constraint_matrix(self) -> sp.csc_matrix:
         """The QP's constraint matrix of the last sample, unscaled (inputs in m^3/s)."""
         A = self._A.copy()
         return (A @ sp.diags(1.0 / self._scale)).tocsc()
 
-    def _qp_data(self, x0: float, u_prev: float, r: np.ndarray, lin: dict[str, np.ndarray]) -> tuple[np.ndarray, ...]:
-        """Ax (the scaled values of A), q, l, u of this sample."""
-        xbar, ubar, A_k, B_k = lin["xbar"], lin["ubar"], lin["A"], lin["B"]
-        f = xbar[1:]
-        c = f - A_k * xbar[:-1] - B_k * ubar
-        c[0] += A_k[0] * x0  # x_0 = xbar_0 is data: c_0 = f_0 - B_0*ubar_0
-        Ax = self._A.data.copy()
-        Ax[self._iA] = -A_k[1:]
-        Ax[self._iB] = -B_k * self._q_span
-        q = self._q_template.copy()
-        q[self._ix[: self.N - 1]] = self._q_ref_gain * r[1:]
-        q[self._iu[0]] = self._q_rate_gain * u_prev
-        l, u = self._l_template.copy(), self._u_template.copy()
-        l[self._dyn_rows] = u[self._dyn_rows] = c
-        l[1] += u_prev
-        u[1] += u_prev
-        return Ax, q, l, u
-
-    def _cost_constant(self, x0: float, u_prev: float, r: np.ndarray) -> float:
-        """The terms of the cost that do not depend on v: Q_x*(x_0 - r_0)^2,
-        Q_x*r_k^2 (k = 1..N-1), Q_u*u_{-1}^2."""
-        st = self.settings
-        return float(st.Q_x * ((x0 - r[0]) ** 2 + np.sum(r[1:] ** 2)) + st.Q_u * u_prev ** 2)
-
-    def _shift_warm_start(self) -> None:
-        if self._warm is None:
-            return
-        x, y = self._warm
-        self._solver.warm_start(x=np.concatenate((x[VARIABLES_PER_STAGE:], x[-VARIABLES_PER_STAGE:])),
-                                y=np.concatenate((y[ROWS_PER_STAGE:], y[-ROWS_PER_STAGE:])))
-
     def _solve(self, x0: float, u_prev: float, d: float, r: np.ndarray) -> MPCSolution | None:
         start = time.perf_counter()
-        lin = self.linearise(x0, self.nominal_inputs(u_prev), d)
-        self.last_linearisation = lin
-        Ax, q, l, u = self._qp_data(x0, u_prev, r, lin)
-        if not (np.all(np.isfinite(Ax)) and np.all(np.isfinite(l[self._dyn_rows]))):
+        data = self._data
+        data[0], data[1], data[2] = x0, u_prev, d
+        data[self._r] = r
+        if not self._planned:
+            self._plan[:] = u_prev
+        flag = self._fn()
+        self._linearised = True
+        if flag != 0 or not self._scalars[1]:
             return MPCSolution(u=u_prev, success=False, status="failed", solver_status="non-finite linearisation",
                                iterations=0, cost=float("nan"), solve_time=time.perf_counter() - start,
                                levels=np.array([]), inputs=np.array([]))
-        self._A.data[:] = Ax
-        self._solver.update(Ax=Ax, q=q, l=l, u=u)
-        self._shift_warm_start()
+        self._A.data[:] = self._Ax
+        self._solver.update(Ax=self._Ax, q=self._qv, l=self._lv, u=self._uv)
+        if self._warm:
+            self._solver.warm_start(x=self._x_warm, y=self._y_warm)
         res = self._solver.solve(raise_error=False)
         solve_time = time.perf_counter() - start
         info = dict(solver_status=str(res.info.status), iterations=int(res.info.iter), solve_time=solve_time)
-        v = None if res.x is None else np.asarray(res.x, dtype=float) * self._scale
-        if res.info.status_val != osqp.SolverStatus.OSQP_SOLVED or v is None or not np.all(np.isfinite(v)):
+        x = None if res.x is None else np.asarray(res.x, dtype=float)
+        if res.info.status_val != osqp.SolverStatus.OSQP_SOLVED or x is None or not np.isfinite(x).all():
             return MPCSolution(u=u_prev, success=False, status="failed", cost=float("nan"),
                                levels=np.array([]), inputs=np.array([]), **info)
-        inputs = v[self._iu]
-        self._nominal = np.clip(inputs, self.params.q_min, self.params.q_max)
-        self._warm = (np.asarray(res.x, dtype=float).copy(), np.asarray(res.y, dtype=float).copy())
-        levels = np.concatenate(([x0], v[self._ix]))
-        cost = float(res.info.obj_val) + self._cost_constant(x0, u_prev, r)
+        inputs = x[::VARIABLES_PER_STAGE] * self._q_span
+        np.clip(inputs, self.params.q_min, self.params.q_max, out=self._plan)
+        self._planned = True
+        self._shift_into_warm_start(x, np.asarray(res.y, dtype=float))
+        levels = np.empty(self.N + 1)
+        levels[0] = x0
+        levels[1:] = x[1::VARIABLES_PER_STAGE]
+        cost = float(res.info.obj_val) + float(self._scalars[0])
         return self._result(inputs, levels, u_prev, success=True, status="optimal", cost=cost, **info)
+
+    def _shift_into_warm_start(self, x: np.ndarray, y: np.ndarray) -> None:
+        """The next sample's warm start: the solution ``x``, ``y`` shifted by one stage,
+        its last stage repeated."""
+        nv, nr = VARIABLES_PER_STAGE, ROWS_PER_STAGE
+        self._x_warm[:-nv], self._x_warm[-nv:] = x[nv:], x[-nv:]
+        self._y_warm[:-nr], self._y_warm[-nr:] = y[nr:], y[-nr:]
+        self._warm = True
