@@ -110,3 +110,25 @@ def test_ipopt_is_cut_off_at_the_budget_and_the_fallback_applies():
     assert not solution.success and solution.status.startswith("fallback")
     assert "WallTime" in solution.solver_status
     assert solution.u == pytest.approx(PARAMS.q_L)  # the previous input held
+
+
+def test_sqp_solves_nearly_empty_draining_tank_without_rescue():
+    """Random cold states (the benchmark's distribution, seed 1) with the nearly empty,
+    strongly draining tank whose optimal plan drives the design model's level below zero
+    (state 990: x_0 = 0.18 m, d = -0.039 m^3/s): its violated rollout got the cost's
+    multipliers at both cold starts and IPOPT had to rescue it; the cold start with the
+    other multipliers solves it. Every state is solved by the SQP itself, with the first
+    move of IPOPT at tol 1e-12 within 1e-6 m^3/s."""
+    states = random_cold_states(1000, seed=1)
+    sample = [states[990]] + states[:40]
+    nmpc = NMPC(PARAMS, SETTINGS)
+    reference = NMPC(PARAMS, SETTINGS.replace(nmpc_tol=1e-12, nmpc_max_iter=3000), solver="ipopt",
+                     time_limited=False)
+    for x0, u_prev, d, r in sample:
+        nmpc.reset()
+        reference.reset()
+        solution, exact = nmpc.solve(x0, u_prev, d, r), reference.solve(x0, u_prev, d, r)
+        assert solution.success and exact.success
+        assert "rescue" not in solution.solver_status and "sqp" in solution.solver_status
+        assert solution.u == pytest.approx(exact.u, abs=1e-6)
+    assert sample[0][0] == pytest.approx(0.1829, abs=1e-4) and sample[0][2] == pytest.approx(-0.0393, abs=1e-4)

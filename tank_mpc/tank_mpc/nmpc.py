@@ -38,18 +38,18 @@ library is compiled (in a background thread, once per machine), or where there i
 no compiler, the same function runs in-process. Warm start: the previous primal-dual
 solution shifted by one stage. Cold start (after ``reset()``, a failure, or when the
 warm start fails): the input moved at the rate limit towards the steady flow of
-the reference and rolled out through the design model (:func:`_rollout`), with
-multipliers that make the Lagrangian stationary there (:func:`_adjoint_guess`);
-then the same point with the cost's multipliers. Success is decided on the
-returned point: constraint violation, Lagrangian gradient and complementarity all
-within 10x ``nmpc.tolerance``. CasADi's generated SQP does not count its
-iterations: ``MPCSolution.iterations`` is -1 for sqp. Where the SQP fails from every
-start (a handful of nearly empty tanks with a strong negative disturbance estimate,
-whose optimal plans drive the design model's level below zero: the QP's steps vanish
-while the multipliers are still wrong), IPOPT solves the same NLP from the cold start
-within the rest of the time budget and the same iteration limit (``solver_status``
-says so), and its solution
-warm-starts the next sample's SQP. No solver prints anything. ``sqp`` serves horizons up to
+the reference and rolled out through the design model (:func:`_rollout`), with one
+of two sets of multipliers (:func:`_adjoint_guess`): those that make the Lagrangian
+stationary there if they satisfy the KKT conditions within the success threshold
+(the rollout is the solution: 0 iterations), else the cost's; after a failure the
+same point with the other set. Success is decided on the returned point: constraint
+violation, Lagrangian gradient and complementarity all within 10x
+``nmpc.tolerance``. CasADi's generated SQP does not count its iterations:
+``MPCSolution.iterations`` is -1 for sqp. Where the SQP fails from both cold starts
+(none of 4000 random cold states of the benchmark's distribution), IPOPT solves the
+same NLP from the cold start within the rest of the time budget and the same
+iteration limit (``solver_status`` says so), and its solution warm-starts the next
+sample's SQP. No solver prints anything. ``sqp`` serves horizons up to
 :data:`SQP_MAX_HORIZON`; longer ones are served by ``fatrop``.
 ``fatrop``: structure-exploiting interior point (Riccati recursion, cost linear in
 N) on the NLP in optimal-control form (stage k holds the controls (v_k, s_{k+1})
@@ -277,11 +277,27 @@ def _adjoint_guess(nlp: dict[str, Any], p: _Parameters, N: int) -> ca.Function:
       SQP stalls there (its step is 0, the line search rejects it and only damps the
       multiplier update).
     * ``cost``: only the slack bounds' (-rho_1), the dynamics rows' 0, so that the
-      first Hessian is the cost's (a Gauss-Newton step). Where the rollout violates a
-      level bound the adjoint multipliers carry the slack penalty back through the
-      horizon (hundreds per row), the first Hessian is far from convex and the SQP
-      diverged from 8 of 300 random cold states; these multipliers are used there
-      instead of the adjoint ones, and as the second attempt after a failure.
+      first Hessian is the cost's (a Gauss-Newton step). From a rollout that is not
+      optimal the SQP started with them converged in at most 7 iterations on 996 of
+      1000 random cold states (with the adjoint ones: up to 29 iterations, and 8 of
+      1000 failed), so they are the first cold start wherever the adjoint ones do not
+      already solve the problem (:func:`_sqp_function`).
+
+    Where one set fails the other has succeeded on every random cold state tried. The
+    cost's stall on an optimal rollout (above). Otherwise a failure from either set
+    looks the same: the QP returns a zero step while the iterate still violates the
+    constraints (by 1e-4 to 0.3) and the SQP stops ("search direction becomes too
+    small"). Analysed on a nearly empty tank with a strong negative disturbance
+    estimate (x_0 = 0.18 m, u_{-1} = 0.014, d = -0.039 m^3/s), which the SQP failed
+    from both cold starts when a violated rollout got the cost's multipliers twice:
+    the optimal plan drives the design model's level below zero and its dynamics
+    multipliers are 700-3000 (the slack penalty carried back through the horizon);
+    one SQP step from the cost's raises them to that size while the levels are still
+    those of the rollout, the exact Hessian (-lam_dyn*f'' on the levels, f'' =
+    d^2x+/dx^2 growing like h^-3/2 as the tank empties) has three negative
+    eigenvalues (down to -2.4e4), qrqp meets a singular KKT matrix and cycles between
+    adding and dropping one bound up to :data:`QP_MAX_ITERATIONS`; from the adjoint
+    ones (consistent with that plan) the SQP converges in 4 iterations.
     """
     lim = p.limits
     inputs, levels = _rollout(p)
@@ -316,10 +332,7 @@ def _adjoint_guess(nlp: dict[str, Any], p: _Parameters, N: int) -> ca.Function:
         mu_next = mu
     cost_lam_x = ca.repmat(ca.vertcat(0.0, 0.0, -p.w[WEIGHT_NAMES.index("rho_1")]), N)
     cost_lam_g = ca.DM.zeros(4 * N)
-    violated = ca.mmax(w0[2::3]) > 0.0
-    return ca.Function("cold_start", [p.vector],
-                       [w0, ca.if_else(violated, cost_lam_x, ca.vertcat(*lam_x)),
-                        ca.if_else(violated, cost_lam_g, ca.vertcat(*lam_g)), cost_lam_x, cost_lam_g],
+    return ca.Function("cold_start", [p.vector], [w0, ca.vertcat(*lam_x), ca.vertcat(*lam_g), cost_lam_x, cost_lam_g],
                        ["p"], ["w0", "lam_x0", "lam_g0", "cost_lam_x0", "cost_lam_g0"])
 
 
@@ -404,17 +417,21 @@ def _solver_options(solver: str, settings: MPCSettings, max_iter: int, budget: f
 
 
 #: Start modes of the sqp solver function: the previous solution shifted by one stage,
-#: the cold start with the adjoint multipliers, the cold start with the cost's.
-WARM, COLD, COLD_COST = 0.0, 1.0, 2.0
+#: the cold start with the multipliers chosen first, the cold start with the other ones
+#: (:func:`_sqp_function`).
+WARM, COLD, COLD_OTHER = 0.0, 1.0, 2.0
 
 
 def _sqp_function(form: _Formulation, solver: ca.Function, tolerance: float) -> ca.Function:
     """The sqp solver function: (p, w, lam_x, lam_g, start) -> (w*, f*, lam_x*, lam_g*, kkt,
     ok, u*, x*) where (w, lam_x, lam_g) is the previous solution, ``start`` one of
-    :data:`WARM` (start from it, shifted by one stage), :data:`COLD`, :data:`COLD_COST`
-    (the cold starts of ``form.guess``); kkt the residuals of :func:`_kkt_residuals` at
-    the solution, ok 1 if they are all within ``tolerance`` and w* is finite, u* the
-    inputs u_0..u_{N-1} [m^3/s] and x* the levels x_1..x_N [m]."""
+    :data:`WARM` (start from it, shifted by one stage), :data:`COLD`, :data:`COLD_OTHER`
+    (the cold starts of ``form.guess``: the rollout with the adjoint multipliers where
+    they already satisfy the KKT conditions within ``tolerance`` (the rollout is the
+    solution), else with the cost's; ``COLD_OTHER`` the rollout with the other set);
+    kkt the residuals of :func:`_kkt_residuals` at the solution, ok 1 if they are all
+    within ``tolerance`` and w* is finite, u* the inputs u_0..u_{N-1} [m^3/s] and x* the
+    levels x_1..x_N [m]."""
     nw, ng = form.nlp["x"].shape[0], form.nlp["g"].shape[0]
     p = ca.MX.sym("p", form.nlp["p"].shape[0])
     w, lam_x, lam_g = ca.MX.sym("w", nw), ca.MX.sym("lam_x", nw), ca.MX.sym("lam_g", ng)
@@ -424,13 +441,16 @@ def _sqp_function(form: _Formulation, solver: ca.Function, tolerance: float) -> 
         return ca.vertcat(vector[block:], vector[-block:])
 
     w0, lam_x0, lam_g0, cost_lam_x0, cost_lam_g0 = form.guess(p)
-    cold = [w0, ca.if_else(mode == COLD, lam_x0, cost_lam_x0), ca.if_else(mode == COLD, lam_g0, cost_lam_g0)]
+    residuals = _kkt_residuals(form)
+    rollout_optimal = ca.mmax(residuals(w0, p, lam_x0, lam_g0)) <= tolerance
+    adjoint = (mode == COLD) == rollout_optimal  # COLD: adjoint iff optimal; COLD_OTHER: the other
+    cold = [w0, ca.if_else(adjoint, lam_x0, cost_lam_x0), ca.if_else(adjoint, lam_g0, cost_lam_g0)]
     start = [ca.if_else(mode == WARM, shift(warm, block), cold_k) for cold_k, warm, block in
              zip(cold, (w, lam_x, lam_g), (form.stage, form.stage, form.rows))]
     lbg, ubg = form.bounds_g(p)
     sol = solver(x0=start[0], lam_x0=start[1], lam_g0=start[2], p=p, lbx=form.lbw, ubx=form.ubw, lbg=lbg, ubg=ubg)
     w_opt = sol["x"]
-    kkt = _kkt_residuals(form)(w_opt, p, sol["lam_x"], sol["lam_g"])
+    kkt = residuals(w_opt, p, sol["lam_x"], sol["lam_g"])
     total = ca.sum1(w_opt)
     ok = ca.logic_and(ca.logic_and(kkt[0] <= tolerance, kkt[1] <= tolerance),
                       ca.logic_and(kkt[2] <= tolerance, ca.fabs(total) < math.inf))
@@ -618,8 +638,9 @@ class NMPC(RecedingHorizonController):
         p, w, lam_x, lam_g, start_mode = fn.inputs
         p[:3 + self.N] = self._p[:3 + self.N]
         # A warm start from an unrelated plan can mislead, and so can one cold start:
-        # the next start is tried after a failure (see _adjoint_guess), time permitting.
-        starts = (COLD, COLD_COST) if self._cold else (WARM, COLD, COLD_COST)
+        # the next start is tried after a failure (see _adjoint_guess, _sqp_function),
+        # time permitting.
+        starts = (COLD, COLD_OTHER) if self._cold else (WARM, COLD, COLD_OTHER)
         start = time.perf_counter()
         deadline = start + BUDGET_FILL * self.time_budget
         for mode in starts:
