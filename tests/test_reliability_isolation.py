@@ -10,8 +10,6 @@ and the stack's address as a static peer, must not reach the plant either.
 from __future__ import annotations
 
 import os
-import shutil
-import subprocess
 import sys
 import time
 
@@ -21,6 +19,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Float64
 
 from support.limits import T_S
+from support.netns import Hosts, cannot_make_netns
 from support.probe import Probe
 from support.processes import NodeProcess, start_node, stop_all, wait_for
 from support.stacks import LockstepStack
@@ -152,14 +151,6 @@ NETNS = f"tankrel{os.getpid() % 10000}"
 SUBNET = "10.213.{}.{}"
 
 
-def _can_make_netns() -> str:
-    if os.geteuid() != 0:
-        return "needs root"
-    if shutil.which("ip") is None:
-        return "needs iproute2 (ip)"
-    return ""
-
-
 INTRUDER = r"""
 import sys, time
 import rclpy
@@ -184,7 +175,7 @@ rclpy.try_shutdown()
 """
 
 
-@pytest.mark.skipif(bool(_can_make_netns()), reason=_can_make_netns() or "ok")
+@pytest.mark.skipif(bool(cannot_make_netns()), reason=cannot_make_netns() or "ok")
 def test_publisher_on_another_host_does_not_reach_the_plant(ros_env, tmp_path):
     """The 'other host' is a network namespace with a veth link to this one (10.213.x.2 <->
     10.213.x.1); there, on the stack's domain, with subnet discovery and this side as a static
@@ -192,21 +183,14 @@ def test_publisher_on_another_host_does_not_reach_the_plant(ros_env, tmp_path):
     listener on this side with subnet discovery does see the remote intruder's graph."""
     x = os.getpid() % 200 + 20
     here, there = SUBNET.format(x, 1), SUBNET.format(x, 2)
-    veth = f"vr{os.getpid() % 100000}"
-    cmds = [["ip", "netns", "add", NETNS], ["ip", "link", "add", veth + "a", "type", "veth", "peer", "name", veth + "b"],
-            ["ip", "link", "set", veth + "b", "netns", NETNS], ["ip", "addr", "add", f"{here}/24", "dev", veth + "a"],
-            ["ip", "link", "set", veth + "a", "up"],
-            ["ip", "-n", NETNS, "addr", "add", f"{there}/24", "dev", veth + "b"],
-            ["ip", "-n", NETNS, "link", "set", veth + "b", "up"], ["ip", "-n", NETNS, "link", "set", "lo", "up"]]
-    try:
-        for cmd in cmds:
-            subprocess.run(cmd, check=True, capture_output=True, timeout=10)
+    with Hosts() as hosts:
+        hosts.host(NETNS, f"vr{os.getpid() % 100000}", there, here=here)
         stack = LockstepStack(ros_env, tmp_path, levels=[0.8])
         try:
             stack.wait_samples(10)
             remote_env = {k: v for k, v in ros_env.items()}
             remote_env.update(ROS_AUTOMATIC_DISCOVERY_RANGE="SUBNET", ROS_STATIC_PEERS=here)
-            remote = NodeProcess(["ip", "netns", "exec", NETNS, sys.executable, "-c", INTRUDER, "4"], remote_env,
+            remote = NodeProcess([*hosts.exec_prefix(NETNS), sys.executable, "-c", INTRUDER, "4"], remote_env,
                                  tmp_path / "intruder.log", capture=True)
             # control: a subnet-discovery participant on this side sees the intruder
             control_env = dict(ros_env, ROS_AUTOMATIC_DISCOVERY_RANGE="SUBNET", ROS_STATIC_PEERS=there)
@@ -220,9 +204,6 @@ def test_publisher_on_another_host_does_not_reach_the_plant(ros_env, tmp_path):
             _check_untouched(stack.probe)
         finally:
             stack.close()
-    finally:
-        subprocess.run(["ip", "link", "del", veth + "a"], capture_output=True, timeout=10)
-        subprocess.run(["ip", "netns", "del", NETNS], capture_output=True, timeout=10)
 
 
 _CONTROL = r"""

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from support.limits import DQ_MAX, MPC, Q_MAX, Q_MIN, T_S, TOL
-from support.processes import Echo, NodeProcess, stop_all, wait_for
+from support.processes import Echo, stop_all, wait_for
+from support.runs import run_to_end
 from support.stacks import start_stack
 from tank_bringup_scripts.closed_loop import ClosedLoopResult
 from tank_bringup_scripts.scenario import paper_scenario
@@ -62,12 +63,7 @@ def test_run_script_accelerated(ros_env, tmp_path):
     argv = [sys.executable, "-m", "tank_bringup_scripts.run", "--mode", "nmpc", "--scenario", "paper",
             "--clock", "accelerated", "--rate", "10", "--duration", "60", "--bag", str(bag), "--csv", str(csv),
             "--domain-id", ros_env["ROS_DOMAIN_ID"], "--quiet"]
-    run = NodeProcess(argv, ros_env, tmp_path / "run.log")
-    try:
-        code = run.wait(120)
-    finally:
-        run.stop()
-    assert code == 0, run.output()[-4000:]
+    run_to_end(argv, ros_env, tmp_path / "run.log", timeout=120)
     result = ClosedLoopResult.read_csv(csv)
     print(f"accelerated: samples at t = {result.t.tolist()}; levels {np.round(result.level[:5], 4).tolist()}")
     np.testing.assert_array_equal(result.t, T_S * np.arange(round(60 / T_S)))

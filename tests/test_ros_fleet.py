@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import subprocess
 import sys
 import time
 
@@ -20,6 +18,7 @@ import psutil
 import pytest
 
 from support.limits import Q_MAX, Q_MIN, T_S
+from support.netns import Hosts, cannot_make_netns
 from support.processes import Echo, NodeProcess, stop_all, wait_for
 
 pytestmark = pytest.mark.ros
@@ -143,24 +142,12 @@ def test_fleet_on_one_machine(ros_env, tmp_path):
 
 # -- three hosts -------------------------------------------------------------------------------
 
-def _can_make_netns() -> str:
-    if os.geteuid() != 0:
-        return "needs root"
-    if shutil.which("ip") is None:
-        return "needs iproute2 (ip)"
-    return ""
-
-
 HOSTS = {"plants": 1, "estimators": 2, "controllers": 3}  # the nodes each host runs -> its address
 SUBNET = "10.214.{}.{}"
 BRIDGE_ADDRESS = 254  # this side (the test's subscriber) on the bridge
 
 
-def _ip(*args: str) -> None:
-    subprocess.run(["ip", *args], check=True, capture_output=True, timeout=10)
-
-
-@pytest.mark.skipif(bool(_can_make_netns()), reason=_can_make_netns() or "ok")
+@pytest.mark.skipif(bool(cannot_make_netns()), reason=cannot_make_netns() or "ok")
 def test_fleet_over_three_hosts(ros_env, tmp_path):
     """Three network namespaces (the hosts) on a bridge with this side: the plants of 3 tanks on
     one, their estimators on another, their controllers on the third, each host a fleet command
@@ -173,49 +160,33 @@ def test_fleet_over_three_hosts(ros_env, tmp_path):
     veth = {name: f"tf{tag}h{n}" for name, n in HOSTS.items()}
     here = SUBNET.format(x, BRIDGE_ADDRESS)
     addresses = {name: SUBNET.format(x, n) for name, n in HOSTS.items()}
-    made_links, made_netns = [], []
     fleets, echo = {}, None
-    try:
-        _ip("link", "add", bridge, "type", "bridge")
-        made_links.append(bridge)
-        _ip("addr", "add", f"{here}/24", "dev", bridge)
-        _ip("link", "set", bridge, "up")
+    with Hosts() as hosts:
+        hosts.bridge(bridge, here)
         for name in HOSTS:
-            _ip("netns", "add", netns[name])
-            made_netns.append(netns[name])
-            _ip("link", "add", veth[name] + "a", "type", "veth", "peer", "name", veth[name] + "b")
-            made_links.append(veth[name] + "a")
-            _ip("link", "set", veth[name] + "a", "master", bridge)
-            _ip("link", "set", veth[name] + "a", "up")
-            _ip("link", "set", veth[name] + "b", "netns", netns[name])
-            _ip("-n", netns[name], "addr", "add", f"{addresses[name]}/24", "dev", veth[name] + "b")
-            _ip("-n", netns[name], "link", "set", veth[name] + "b", "up")
-            _ip("-n", netns[name], "link", "set", "lo", "up")
-        for name in HOSTS:
-            peers = ";".join([here] + [a for n, a in addresses.items() if n != name])
-            env = dict(ros_env, ROS_STATIC_PEERS=peers)
-            fleets[name] = _fleet(["--no-watch", "--network-discovery", "--tanks", str(tanks), "--processes", "1",
-                                   "--nodes", name, "--domain-id", ros_env["ROS_DOMAIN_ID"]], env,
-                                  tmp_path / f"{name}.log", prefix=["ip", "netns", "exec", netns[name]])
-        echo = _echo(tanks, dict(ros_env, ROS_AUTOMATIC_DISCOVERY_RANGE="SUBNET",
-                                 ROS_STATIC_PEERS=";".join(addresses.values())), tmp_path / "echo.log")
-        wait_for(lambda: all(len(_workers(f)) == 1 for f in fleets.values()) or
-                 not all(f.alive() for f in fleets.values()), 30, "each host's fleet child")
-        children = {name: _workers(f) for name, f in fleets.items()}
-        start, end = _watch(echo, tanks, lambda: all(f.alive() for f in fleets.values()))
-        for name, f in fleets.items():
-            environ = children[name][0].environ()
-            assert environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SUBNET", name
-        stop_all(list(fleets.values()), timeout=15)
-        codes = {name: f.process.returncode for name, f in fleets.items()}
-        assert set(codes.values()) == {130}, {n: (c, fleets[n].output()[-2000:]) for n, c in codes.items()}
-        orphans = [c for cs in children.values() for c in cs if c.is_running() and c.status() != psutil.STATUS_ZOMBIE]
-        assert not orphans, orphans
-        problems = _judge(echo, tanks, start, end)
-        assert not problems, problems
-    finally:
-        stop_all(list(fleets.values()) + ([echo] if echo is not None else []))
-        for link in made_links:
-            subprocess.run(["ip", "link", "del", link], capture_output=True, timeout=10)
-        for name in made_netns:
-            subprocess.run(["ip", "netns", "del", name], capture_output=True, timeout=10)
+            hosts.host(netns[name], veth[name], addresses[name], bridge=bridge)
+        try:
+            for name in HOSTS:
+                peers = ";".join([here] + [a for n, a in addresses.items() if n != name])
+                env = dict(ros_env, ROS_STATIC_PEERS=peers)
+                fleets[name] = _fleet(["--no-watch", "--network-discovery", "--tanks", str(tanks), "--processes", "1",
+                                       "--nodes", name, "--domain-id", ros_env["ROS_DOMAIN_ID"]], env,
+                                      tmp_path / f"{name}.log", prefix=hosts.exec_prefix(netns[name]))
+            echo = _echo(tanks, dict(ros_env, ROS_AUTOMATIC_DISCOVERY_RANGE="SUBNET",
+                                     ROS_STATIC_PEERS=";".join(addresses.values())), tmp_path / "echo.log")
+            wait_for(lambda: all(len(_workers(f)) == 1 for f in fleets.values()) or
+                     not all(f.alive() for f in fleets.values()), 30, "each host's fleet child")
+            children = {name: _workers(f) for name, f in fleets.items()}
+            start, end = _watch(echo, tanks, lambda: all(f.alive() for f in fleets.values()))
+            for name, f in fleets.items():
+                environ = children[name][0].environ()
+                assert environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SUBNET", name
+            stop_all(list(fleets.values()), timeout=15)
+            codes = {name: f.process.returncode for name, f in fleets.items()}
+            assert set(codes.values()) == {130}, {n: (c, fleets[n].output()[-2000:]) for n, c in codes.items()}
+            orphans = [c for cs in children.values() for c in cs if c.is_running() and c.status() != psutil.STATUS_ZOMBIE]
+            assert not orphans, orphans
+            problems = _judge(echo, tanks, start, end)
+            assert not problems, problems
+        finally:
+            stop_all(list(fleets.values()) + ([echo] if echo is not None else []))

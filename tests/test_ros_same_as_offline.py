@@ -5,6 +5,7 @@ input are the same ControllerSupervisor in both)."""
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,11 +20,10 @@ pytestmark = pytest.mark.ros
 DURATION = 120.0  # s: the step up at 50 s, where one SQP iteration is not enough
 
 
-@pytest.mark.parametrize("mode", ["nmpc"])
-def test_failing_solver_same_flows_offline_and_through_the_graph(tmp_path, mode):
-    params_file = tmp_path / "failing.yaml"
-    params_file.write_text(yaml.safe_dump({"/**": {"ros__parameters": {"nmpc": {"max_iterations": 1}}}}))
-    common = ["--mode", mode, "--params-file", str(params_file), "--duration", str(DURATION)]
+def _offline_and_ros(tmp_path: Path, common: list[str], simulate_timeout: float,
+                     run_timeout: float) -> tuple[ClosedLoopResult, ClosedLoopResult]:
+    """``simulate COMMON`` and ``run COMMON --clock lockstep`` (bag in tmp_path/bag) side by
+    side, each within its timeout [s] and exiting 0; their closed loops read from the CSVs."""
     env = ros_environment()
     offline_csv, ros_csv = tmp_path / "offline.csv", tmp_path / "ros.csv"
     simulate = NodeProcess([sys.executable, "-m", "tank_bringup_scripts.simulate", *common, "--csv", str(offline_csv)],
@@ -32,12 +32,20 @@ def test_failing_solver_same_flows_offline_and_through_the_graph(tmp_path, mode)
                        "--bag", str(tmp_path / "bag"), "--csv", str(ros_csv), "--domain-id", env["ROS_DOMAIN_ID"]],
                       env, tmp_path / "run.log")
     try:
-        assert simulate.wait(120) == 0, simulate.output()[-3000:]
-        assert run.wait(180) == 0, run.output()[-3000:]
+        assert simulate.wait(simulate_timeout) == 0, simulate.output()[-3000:]
+        assert run.wait(run_timeout) == 0, run.output()[-3000:]
     finally:
         simulate.stop()
         run.stop()
-    offline, ros = ClosedLoopResult.read_csv(offline_csv), ClosedLoopResult.read_csv(ros_csv)
+    return ClosedLoopResult.read_csv(offline_csv), ClosedLoopResult.read_csv(ros_csv)
+
+
+@pytest.mark.parametrize("mode", ["nmpc"])
+def test_failing_solver_same_flows_offline_and_through_the_graph(tmp_path, mode):
+    params_file = tmp_path / "failing.yaml"
+    params_file.write_text(yaml.safe_dump({"/**": {"ros__parameters": {"nmpc": {"max_iterations": 1}}}}))
+    common = ["--mode", mode, "--params-file", str(params_file), "--duration", str(DURATION)]
+    offline, ros = _offline_and_ros(tmp_path, common, simulate_timeout=120, run_timeout=180)
     assert len(ros.t) == len(offline.t) == round(DURATION / T_S)
     statuses = [s["status"] for s in _statuses(tmp_path / "bag")]
     assert any(s.startswith("fallback") for s in statuses), "the solver never failed: the test tests nothing"
@@ -57,20 +65,7 @@ def test_ltv_and_mhe_same_flows_offline_and_through_the_graph(tmp_path, mode, es
     """The laboratory's controller and estimator in the ROS graph in lockstep compute what
     the offline loop computes (the paper scenario's first 120 s, the step up included)."""
     common = ["--mode", mode, "--estimator", estimator, "--duration", str(DURATION)]
-    env = ros_environment()
-    offline_csv, ros_csv = tmp_path / "offline.csv", tmp_path / "ros.csv"
-    simulate = NodeProcess([sys.executable, "-m", "tank_bringup_scripts.simulate", *common, "--csv", str(offline_csv)],
-                           env, tmp_path / "simulate.log")
-    run = NodeProcess([sys.executable, "-m", "tank_bringup_scripts.run", *common, "--clock", "lockstep", "--quiet",
-                       "--bag", str(tmp_path / "bag"), "--csv", str(ros_csv), "--domain-id", env["ROS_DOMAIN_ID"]],
-                      env, tmp_path / "run.log")
-    try:
-        assert simulate.wait(180) == 0, simulate.output()[-3000:]
-        assert run.wait(240) == 0, run.output()[-3000:]
-    finally:
-        simulate.stop()
-        run.stop()
-    offline, ros = ClosedLoopResult.read_csv(offline_csv), ClosedLoopResult.read_csv(ros_csv)
+    offline, ros = _offline_and_ros(tmp_path, common, simulate_timeout=180, run_timeout=240)
     assert len(ros.t) == len(offline.t) == int(DURATION / T_S)
     difference = np.max(np.abs(ros.inlet_flow - offline.inlet_flow))
     print(f"{mode} with {estimator}: largest flow difference {difference:.3e} m^3/s")

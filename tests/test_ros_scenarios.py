@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from support.processes import NodeProcess
+from support.runs import run_to_end
 from tank_bringup_scripts.bag_io import read_closed_loop
 from tank_bringup_scripts.closed_loop import run_closed_loop
 from tank_bringup_scripts.compare import scenario_configuration
@@ -36,12 +36,7 @@ def test_compare_through_the_ros_graph_gives_the_offline_closed_loop(tmp_path, r
     out = tmp_path / "out"
     argv = [sys.executable, "-m", "tank_bringup_scripts.compare", "--scenarios", "mismatch", "--modes", "lmpc",
             "--params-file", str(short), "--domain-id", ros_env["ROS_DOMAIN_ID"], "--out", str(out)]
-    process = NodeProcess(argv, ros_env, tmp_path / "compare.log")
-    try:
-        code = process.wait(120)
-    finally:
-        process.stop()
-    assert code == 0, process.output()[-4000:]
+    run_to_end(argv, ros_env, tmp_path / "compare.log", timeout=120)
     config = scenario_configuration("mismatch", None, [str(short)])
     assert config.plant_params != config.params
     offline = run_closed_loop("lmpc", config.scenario, config.params, config.settings, config.tuning,

@@ -19,6 +19,9 @@ in-process function.
 and output buffers allocated once (NumPy arrays it owns), about 2 us a call instead
 of the 15-20 us of a call of the in-process function from Python (which converts
 every argument to a CasADi matrix). ``ctypes`` releases the GIL during the call.
+:class:`InProcessFunction` offers the same buffer interface around the in-process
+function, and :func:`load_or_in_process` returns the compiled function or, without
+a compiler, that wrapper.
 """
 from __future__ import annotations
 
@@ -218,3 +221,25 @@ def load_compiled(function: ca.Function) -> CompiledFunction | None:
     or if compiling failed (the caller then keeps the in-process function)."""
     source = generate(function)
     return None if source is None else build(source)
+
+
+class InProcessFunction:
+    """The buffer interface of :class:`CompiledFunction` around an in-process CasADi
+    function (where there is no C compiler, or until the library is compiled)."""
+
+    def __init__(self, function: ca.Function) -> None:
+        self._function = function
+        self.inputs = [np.zeros(function.sparsity_in(i).numel()) for i in range(function.n_in())]
+        self.outputs = [np.zeros(function.sparsity_out(i).numel()) for i in range(function.n_out())]
+
+    def __call__(self) -> int:
+        """Evaluate with the current input buffers into the output buffers; 0 (ok)."""
+        for out, value in zip(self.outputs, self._function(*self.inputs)):
+            out[:] = np.asarray(value, dtype=float).ravel()
+        return 0
+
+
+def load_or_in_process(function: ca.Function) -> CompiledFunction | InProcessFunction:
+    """``function`` compiled (or found in the cache), else in-process (:func:`load_compiled`)."""
+    compiled = load_compiled(function)
+    return InProcessFunction(function) if compiled is None else compiled

@@ -56,7 +56,7 @@ import osqp
 import scipy.sparse as sp
 
 from tank_mpc.base import RecedingHorizonController
-from tank_mpc.compiled import CompiledFunction, load_compiled
+from tank_mpc.compiled import CompiledFunction, InProcessFunction, load_or_in_process
 from tank_mpc.settings import OSQP_RHO, MPCSettings, MPCSolution, osqp_options
 from tank_plant.model import TankParameters, euler_step
 
@@ -86,21 +86,6 @@ def euler_linearisation(params: TankParameters, N: int) -> ca.Function:
                        ["x0", "ubar", "d"], ["xbar", "A", "B"])
 
 
-class _InProcess:
-    """The buffer interface of :class:`~tank_mpc.compiled.CompiledFunction` around an
-    in-process CasADi function (where there is no C compiler)."""
-
-    def __init__(self, function: ca.Function) -> None:
-        self._function = function
-        self.inputs = [np.zeros(function.sparsity_in(i).numel()) for i in range(function.n_in())]
-        self.outputs = [np.zeros(function.sparsity_out(i).numel()) for i in range(function.n_out())]
-
-    def __call__(self) -> int:
-        for out, value in zip(self.outputs, self._function(*self.inputs)):
-            out[:] = np.asarray(value, dtype=float).ravel()
-        return 0
-
-
 class LTVMPC(RecedingHorizonController):
     """Successive-linearisation (LTV) MPC (see the module docstring)."""
 
@@ -125,7 +110,7 @@ class LTVMPC(RecedingHorizonController):
         self._P = self._cost_matrix()
         self._A, self._iA, self._iB = self._constraint_matrix()
         self._templates()
-        self._fn: CompiledFunction | _InProcess = self._load(self.qp_data_function())
+        self._fn: CompiledFunction | InProcessFunction = load_or_in_process(self.qp_data_function())
         self._data = self._fn.inputs[0]  # x_0, u_{-1}, d, r_0..r_{N-1}, the last plan
         self._r = slice(SAMPLE_DATA, SAMPLE_DATA + N)
         self._plan = self._data[SAMPLE_DATA + N:]  # a view: the plan is written in place
@@ -260,12 +245,6 @@ class LTVMPC(RecedingHorizonController):
                            [ca.vertcat(*Ax), ca.vertcat(*q), ca.vertcat(*lower), ca.vertcat(*upper),
                             ca.vertcat(x0, xbar, ubar, A_k, B_k), ca.vertcat(constant, finite)],
                            ["data"], ["Ax", "q", "l", "u", "lin", "scalars"])
-
-    @staticmethod
-    def _load(function: ca.Function) -> CompiledFunction | _InProcess:
-        """``function`` compiled (cached), else in-process."""
-        compiled = load_compiled(function)
-        return _InProcess(function) if compiled is None else compiled
 
     # -- per sample ------------------------------------------------------------------------
     def predict(self, x0: float, inputs: np.ndarray, d: float) -> np.ndarray:

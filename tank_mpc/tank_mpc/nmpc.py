@@ -81,7 +81,7 @@ import casadi as ca
 import numpy as np
 
 from tank_mpc.base import RecedingHorizonController
-from tank_mpc.compiled import CompiledFunction, Source, build, generate
+from tank_mpc.compiled import CompiledFunction, InProcessFunction, Source, build, generate
 from tank_mpc.cost import STAGE_COST, WEIGHT_NAMES, weights
 from tank_mpc.settings import MPCSettings, MPCSolution
 from tank_plant.model import TankParameters, level_rate
@@ -462,21 +462,6 @@ def _sqp_function(form: _Formulation, solver: ca.Function, tolerance: float) -> 
                        ["w_opt", "f", "lam_x_opt", "lam_g_opt", "kkt", "ok", "u", "x"])
 
 
-class _InProcess:
-    """The buffer interface of :class:`~tank_mpc.compiled.CompiledFunction` around an
-    in-process CasADi function."""
-
-    def __init__(self, function: ca.Function) -> None:
-        self._function = function
-        self.inputs = [np.zeros(function.sparsity_in(i).numel()) for i in range(function.n_in())]
-        self.outputs = [np.zeros(function.sparsity_out(i).numel()) for i in range(function.n_out())]
-
-    def __call__(self) -> int:
-        for out, value in zip(self.outputs, self._function(*self.inputs)):
-            out[:] = np.asarray(value, dtype=float).ravel()
-        return 0
-
-
 class NMPC(RecedingHorizonController):
     """Nonlinear MPC (see the module docstring).
 
@@ -517,7 +502,7 @@ class NMPC(RecedingHorizonController):
     def _build_function(self) -> None:
         """For sqp: the solver function in-process, and its compiled library loaded from
         the cache or compiled in a background thread (adopted by a later solve)."""
-        self._fn: _InProcess | CompiledFunction | None = None
+        self._fn: InProcessFunction | CompiledFunction | None = None
         self._compiling: threading.Thread | None = None
         self._compiled: CompiledFunction | None = None
         if self.solver_name != "sqp":
@@ -527,7 +512,7 @@ class NMPC(RecedingHorizonController):
                                  _solver_options("ipopt", self.settings, self.max_iterations,
                                                  BUDGET_FILL * self.time_budget))
         function = _sqp_function(self._form, self._nlpsol, KKT_FACTOR * self.settings.nmpc_tol)
-        self._fn = _InProcess(function)
+        self._fn = InProcessFunction(function)
         self._fn.inputs[0][:] = self._p
         source = generate(function)
         if source is None:

@@ -7,7 +7,10 @@
 * :mod:`support.probe`: the test process's own rclpy node (:class:`Probe`).
 * :mod:`support.stacks`: one tank's nodes as separate processes, or composed in one.
 * :mod:`support.fakes`: a plant and an estimator played by the test.
+* :mod:`support.runs`: the run script in lockstep; a command run from start to exit.
+* :mod:`support.netns`: simulated hosts (network namespaces on veth links), removed after use.
 * Runnable stand-ins, started by path (``python tests/support/echo.py ...``):
   ``echo.py`` (``ros2 topic echo``), ``topic_pub.py`` (``ros2 topic pub``), ``burst.py`` (a burst
-  of messages), ``tanks.py`` (several tanks composed in one process).
+  of messages), ``flood.py`` (a hostile reference client), ``tanks.py`` (several tanks composed
+  in one process); the first four share ``script_node.py`` (rclpy up, one node, clean shutdown).
 """

@@ -9,21 +9,17 @@ from __future__ import annotations
 import sys
 import time
 
-import rclpy
-from rclpy.node import Node
 from std_msgs.msg import Float64
 
 from tank_plant.ros.names import DATA_QOS
+from script_node import script_node, spin_until
 
 
 def main(argv: list[str]) -> int:
     topic, n, seconds, value = argv[0], int(argv[1]), float(argv[2]), float(argv[3])
-    rclpy.init()
-    node = Node("burst")
-    pub = node.create_publisher(Float64, topic, DATA_QOS)
-    try:
-        while pub.get_subscription_count() == 0:
-            rclpy.spin_once(node, timeout_sec=0.02)
+    with script_node("burst") as node:
+        pub = node.create_publisher(Float64, topic, DATA_QOS)
+        spin_until(node, lambda: pub.get_subscription_count() > 0)
         print("burst start", flush=True)
         start = time.monotonic()
         msg = Float64(data=value)
@@ -32,9 +28,6 @@ def main(argv: list[str]) -> int:
             if i % 500 == 499:
                 time.sleep(max(0.0, start + (i + 1) * seconds / n - time.monotonic()))
         print(f"burst done {time.monotonic() - start:.3f}", flush=True)
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
     return 0
 
 

@@ -11,11 +11,10 @@ import sys
 import time
 
 import rclpy
-from rclpy.executors import ExternalShutdownException
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 from tank_plant.ros.names import message_class
+from script_node import script_node
 LATCHED = {"setpoint", "reference_trajectory", "controller_mode"}
 
 
@@ -32,11 +31,10 @@ def to_dict(value):
 
 def main() -> int:
     args = [a for a in sys.argv[1:] if not a.startswith("--")]
-    rclpy.init(args=["--ros-args", "-p", f"use_sim_time:={'true' if '--use-sim-time' in sys.argv else 'false'}"])
-    node = Node("topic_echo")
     pending = dict(a.split(":", 1) if ":" in a else (a, "") for a in args)
     subscriptions = {}
-    try:
+    use_sim_time = "true" if "--use-sim-time" in sys.argv else "false"
+    with script_node("topic_echo", args=["--ros-args", "-p", f"use_sim_time:={use_sim_time}"]) as node:
         print("echo ready", flush=True)
         while rclpy.ok():
             for topic, type_name in list(pending.items()):
@@ -60,11 +58,6 @@ def main() -> int:
                     sub._announced = True
                     print(f"matched {topic}", flush=True)
             rclpy.spin_once(node, timeout_sec=0.05)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
     return 0
 
 

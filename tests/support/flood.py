@@ -14,13 +14,12 @@ import math
 import sys
 import time
 
-import rclpy
 from builtin_interfaces.msg import Duration
-from rclpy.node import Node
 from std_msgs.msg import Float64
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from tank_plant.ros.names import COMMAND_QOS, Topics
+from script_node import script_node, spin_until
 
 #: The setpoints of the flood, in turn [m]: impossible, out of range, valid.
 VALUES = (math.nan, math.inf, -math.inf, 99.0, -1.0, 0.8)
@@ -38,13 +37,11 @@ def trajectory(points: int) -> JointTrajectory:
 
 def main(argv: list[str]) -> int:
     namespace, points, rate, seconds = argv[0], int(argv[1]), float(argv[2]), float(argv[3])
-    rclpy.init()
-    node = Node("flood", namespace=namespace)
-    pub_trajectory = node.create_publisher(JointTrajectory, Topics.REFERENCE_TRAJECTORY, COMMAND_QOS)
-    pub_setpoint = node.create_publisher(Float64, Topics.SETPOINT, COMMAND_QOS)
-    try:
-        while pub_trajectory.get_subscription_count() == 0 or pub_setpoint.get_subscription_count() == 0:
-            rclpy.spin_once(node, timeout_sec=0.02)
+    with script_node("flood", namespace=namespace) as node:
+        pub_trajectory = node.create_publisher(JointTrajectory, Topics.REFERENCE_TRAJECTORY, COMMAND_QOS)
+        pub_setpoint = node.create_publisher(Float64, Topics.SETPOINT, COMMAND_QOS)
+        spin_until(node, lambda: pub_trajectory.get_subscription_count() > 0
+                   and pub_setpoint.get_subscription_count() > 0)
         print("flood start", flush=True)
         big = trajectory(points)
         start, sent, trajectories = time.monotonic(), 0, 0
@@ -58,9 +55,6 @@ def main(argv: list[str]) -> int:
                 sent += 1
             time.sleep(max(0.0, start + sent / rate - time.monotonic()))
         print(f"flood done {sent} {time.monotonic() - start:.3f}", flush=True)
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
     return 0
 
 

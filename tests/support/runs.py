@@ -1,6 +1,7 @@
 """The run script (``python -m tank_bringup_scripts.run``) in lockstep, as the tests that read
 its bag and CSV share it: :class:`LockstepRun`, started and finished separately so that
-runs in different ROS domains can overlap."""
+runs in different ROS domains can overlap. :func:`run_to_end`: a command (``run``,
+``compare``) in its own process from start to exit."""
 from __future__ import annotations
 
 import sys
@@ -13,6 +14,8 @@ from support.processes import Echo, NodeProcess, ros_environment, wait_for
 from tank_plant.ros.names import STACK_TOPICS
 
 NS = "/tank"
+#: Characters of a failed command's log shown in the failure.
+LOG_TAIL = 4000
 #: Every topic of the stack with its type, as the bag and the echo have them.
 TYPES = {expand_topic_name(name, "probe", NS): type_name for name, type_name, _ in STACK_TOPICS}
 
@@ -77,3 +80,16 @@ class LockstepRun:
         self.run.stop()
         if self.echo is not None:
             self.echo.stop()
+
+
+def run_to_end(argv: list[str], env: dict[str, str], log: Path, timeout: float) -> NodeProcess:
+    """``argv`` in its own process (output in ``log``) until it exits, within ``timeout``
+    seconds; stopped in any case (SIGINT, then SIGKILL); fails with the tail of its log
+    unless it exits 0."""
+    process = NodeProcess(argv, env, log)
+    try:
+        code = process.wait(timeout)
+    finally:
+        process.stop()
+    assert code == 0, process.output()[-LOG_TAIL:]
+    return process

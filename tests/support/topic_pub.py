@@ -14,12 +14,11 @@ import argparse
 import sys
 import time
 
-import rclpy
 import yaml
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from tank_plant.ros.names import message_class
+from script_node import script_node
 KEEP_ALIVE = 0.1  # s, as ros2topic's --keep-alive default
 
 
@@ -70,9 +69,7 @@ def main(argv: list[str]) -> int:
         reliability=ReliabilityPolicy.RELIABLE if args.qos_reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT,
         durability=DurabilityPolicy.VOLATILE if args.qos_durability == "volatile" else DurabilityPolicy.TRANSIENT_LOCAL)
     cls = message_class(args.type)
-    rclpy.init()
-    node = Node(f"_ros2cli_{time.monotonic_ns() % 10**9}")
-    try:
+    with script_node(f"_ros2cli_{time.monotonic_ns() % 10**9}") as node:
         publisher = node.create_publisher(cls, args.topic, qos)
         while publisher.get_subscription_count() < args.wait_matching_subscriptions:
             time.sleep(0.1)
@@ -85,11 +82,6 @@ def main(argv: list[str]) -> int:
             count += 1
             print(f"publishing #{count}: {msg}", flush=True)
         time.sleep(KEEP_ALIVE)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
     return 0
 
 
