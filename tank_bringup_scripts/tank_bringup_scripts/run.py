@@ -21,6 +21,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,6 +29,7 @@ import yaml
 
 from tank_bringup_scripts.cli import add_configuration_arguments, configuration_files, parse_configuration
 from tank_plant.modes import MODES
+from tank_plant.params import package_config
 from tank_plant.simulator import DisturbanceProfile
 
 CLOCK_MODES = ("lockstep", "realtime", "accelerated")
@@ -35,7 +37,13 @@ CLOCK_MODES = ("lockstep", "realtime", "accelerated")
 #: RECORDER_STOP_TIME of them are the recorder's alone, to drain and finalize the bag.
 STOP_TIMEOUT = 4.5
 RECORDER_STOP_TIME = 1.5
+#: Wall seconds between two looks at the stopping children.
+STOP_POLL = 0.02
 DEFAULT_DOMAIN_ID = 42
+#: Fast DDS profile (config/) the stack's processes discover each other with, unless the
+#: environment names one (FASTRTPS_DEFAULT_PROFILES_FILE): an announcement every 0.5 s.
+DISCOVERY_PROFILE = "fastdds_discovery.xml"
+DISCOVERY_PROFILE_VARIABLE = "FASTRTPS_DEFAULT_PROFILES_FILE"
 #: Lockstep: wall seconds the plant waits for a sample's command and the controller for a
 #: sample's estimate before going on without it.
 LOCKSTEP_PATIENCE = 10.0
@@ -106,26 +114,28 @@ class Stack:
         return [c for c in self.children if not c.stopping and c.process.poll() is not None]
 
     @staticmethod
-    def stop(children: list[Child], deadline: float) -> None:
-        """SIGINT to every child at once; SIGKILL to those still running at ``deadline``."""
+    def stop(children: list[Child], deadline: float, idle: Callable[[float], None] = time.sleep) -> None:
+        """SIGINT to every child at once; SIGKILL to those still running at ``deadline``.
+        While they stop, ``idle(seconds)`` runs (the run script's own node spins, so that it
+        acknowledges what they publish last: a node waits for its acknowledgements)."""
         for child in children:
             child.stopping = True
             if child.process.poll() is None:
                 child.process.send_signal(signal.SIGINT)
+        while any(c.process.poll() is None for c in children) and time.monotonic() < deadline:
+            idle(STOP_POLL)
         for child in children:
-            try:
-                child.process.wait(max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
+            if child.process.poll() is None:
                 child.process.kill()
-                child.process.wait()
+            child.process.wait()
 
-    def stop_all(self) -> None:
+    def stop_all(self, idle: Callable[[float], None] = time.sleep) -> None:
         """Every child is gone within STOP_TIMEOUT s, also when one hangs: the nodes first, all
         at once, then the recorder, so it records what they published last."""
         deadline = time.monotonic() + STOP_TIMEOUT
         nodes = [c for c in self.children if c.name != "recorder"]
-        self.stop(nodes, deadline - RECORDER_STOP_TIME)
-        self.stop([c for c in self.children if c.name == "recorder"], deadline)
+        self.stop(nodes, deadline - RECORDER_STOP_TIME, idle)
+        self.stop([c for c in self.children if c.name == "recorder"], deadline, idle)
 
 
 def stack_environment(domain_id: int | None, localhost_only: bool) -> dict[str, str]:
@@ -134,6 +144,7 @@ def stack_environment(domain_id: int | None, localhost_only: bool) -> dict[str, 
     # explicit both ways: an exported LOCALHOST must not silently defeat --network-discovery
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST" if localhost_only else "SUBNET"
     env.setdefault("PYTHONUNBUFFERED", "1")
+    env.setdefault(DISCOVERY_PROFILE_VARIABLE, str(package_config("tank_bringup_scripts", DISCOVERY_PROFILE)))
     return env
 
 
@@ -159,6 +170,8 @@ def run_parameters(args: argparse.Namespace, config, bag: Path | None) -> dict:
                                     "scenario.reference_levels": [float(v) for v in sc.reference.levels]},
     }
     if bag is not None:
+        for node in ("estimator", "controller"):  # the recorder gets their first messages too
+            nodes[f"/**/{node}"]["wait_for_subscribers"] = ["recorder"]
         waits = [t for node in NODE_TOPICS.values() for t in node]
         if args.clock != "realtime":
             waits.append("/clock")
@@ -277,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"run failed: {exc}", file=sys.stderr, flush=True)
         code = 1
     finally:
-        stack.stop_all()
+        stack.stop_all(monitor.spin)
         monitor.close()
         for s, handler in previous.items():
             signal.signal(s, handler)

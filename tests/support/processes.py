@@ -22,7 +22,8 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-from tank_bringup_scripts.run import Stack
+from tank_bringup_scripts.run import DISCOVERY_PROFILE, DISCOVERY_PROFILE_VARIABLE, Stack
+from tank_plant.params import package_config
 
 REPO = Path(__file__).resolve().parents[2]
 #: The runnable stand-ins of this package (echo.py, topic_pub.py, burst.py, tanks.py).
@@ -38,7 +39,7 @@ NODE_MODULES = {
     "recorder": "tank_bringup_scripts.recorder",
 }
 #: Discovery variables of a test's domain (:func:`ros_environment`), for rclpy in the test process.
-DOMAIN_VARIABLES = ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTDDS_BUILTIN_TRANSPORTS")
+DOMAIN_VARIABLES = ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTDDS_BUILTIN_TRANSPORTS", DISCOVERY_PROFILE_VARIABLE)
 
 _domains = itertools.count((os.getpid() * 7) % 90)
 _held: dict[int, object] = {}  # domain id -> the open lock file that reserves it for this process
@@ -64,13 +65,15 @@ def next_domain_id() -> int:
 
 
 def ros_environment(domain_id: int | None = None) -> dict[str, str]:
-    """The environment of a test's child processes: its own domain, localhost discovery, UDPv4."""
+    """The environment of a test's child processes: its own domain, localhost discovery, UDPv4,
+    the stack's discovery profile (as ``run`` gives its nodes)."""
     env = dict(os.environ)
     env.update({
         "ROS_DOMAIN_ID": str(next_domain_id() if domain_id is None else domain_id),
         "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
         "FASTDDS_BUILTIN_TRANSPORTS": "UDPv4",
         "PYTHONUNBUFFERED": "1",
+        DISCOVERY_PROFILE_VARIABLE: str(package_config("tank_bringup_scripts", DISCOVERY_PROFILE)),
     })
     return env
 
