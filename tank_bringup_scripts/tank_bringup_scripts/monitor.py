@@ -58,20 +58,24 @@ class Monitor:
             if status.name == self.controller:
                 if values.get("reference_source", "none") != "none":
                     self.controller_has_reference = True
-                if values.get("estimate_connected") == "True" or "t_s" in values:
+                if (values.get("estimate_connected") == "True" and values.get("outputs_connected") == "True"
+                        or "t_s" in values):
                     self.controller_connected = True
                 if "t_s" in values and self.plant_sample is not None:
                     t, level = self.plant_sample
                     if not self.samples or self.samples[-1].t != t:
                         self.samples.append(ProgressLine(t, level, float(values["inlet_flow_m3s"])))
-            elif status.name == self.estimator and values.get("inputs_connected") == "True":
+            elif (status.name == self.estimator and values.get("inputs_connected") == "True"
+                  and values.get("outputs_connected") == "True"):
                 self.estimator_connected = True
             elif status.name == self.plant and "sim_time_s" in values:
                 self.plant_sample = (float(values["sim_time_s"]), float(values["level_m"]))
 
     @property
     def stack_ready(self) -> bool:
-        """The controller has its reference and its estimate stream; the estimator its inputs."""
+        """The controller has its reference and its estimate stream; the estimator its inputs;
+        the outputs of both reach every subscription they have discovered and the nodes of
+        their ``wait_for_subscribers`` (the recorder)."""
         return self.controller_has_reference and self.controller_connected and self.estimator_connected
 
     def spin(self, seconds: float = 0.05) -> None:

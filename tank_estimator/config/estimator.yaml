@@ -20,3 +20,4 @@
     measurement_margin: 0.0                # measurements outside [-margin, h_max + margin] [m] are rejected
     stale_after: 6.0                       # no good measurement for this long [s] -> estimate stale
     input_wait: 0.5                        # wall seconds a measurement waits for its sample's applied flow
+    wait_for_subscribers: [""]             # node names that must subscribe to every estimator topic (e.g. ["recorder"])

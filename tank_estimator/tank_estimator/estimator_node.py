@@ -38,8 +38,8 @@ from tank_estimator.pairing import PairingResult, SamplePairing
 from tank_plant.estimate import StateEstimate
 from tank_plant.modes import design_model
 from tank_plant.params import package_config, read_parameter_files
-from tank_plant.ros.diagnostics import diagnostic_array, diagnostic_status
-from tank_plant.ros.graph import publishers_matched
+from tank_plant.ros.diagnostics import STARTUP_STATUS_PERIOD, STATUS_PERIOD, diagnostic_array, diagnostic_status
+from tank_plant.ros.graph import publishers_matched, subscribed_by
 from tank_plant.ros.names import DATA_QOS, DEFAULT_NAMESPACE, LATCHED_QOS, Topics
 from tank_plant.ros.parameters import accepted, declare_parameters, declare_tank_parameters, rejected
 from tank_plant.table import Setting
@@ -57,6 +57,8 @@ ESTIMATOR_SPECS = [
     Setting("stale_after", "no good measurement for this long -> estimate stale", "s", minimum=1e-3),
     Setting("input_wait", "wall seconds a measurement waits for the sample's applied flow", "s", minimum=0.0,
             maximum=10.0),
+    Setting("wait_for_subscribers", "node names (e.g. recorder) that must subscribe to every topic the estimator "
+            "publishes before its status says outputs_connected", read_only=True),
 ]
 
 
@@ -87,7 +89,8 @@ class EstimatorNode(Node):
         self._last_problem = ""
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.wait_timer = self.create_timer(INPUT_WAIT_PERIOD, self._on_wait_timer, clock=steady, autostart=False)
-        self.create_timer(1.0, self._publish_diagnostics, clock=steady)
+        # Every STARTUP_STATUS_PERIOD s until the inputs are connected, then every STATUS_PERIOD s.
+        self.status_timer = self.create_timer(STARTUP_STATUS_PERIOD, self._publish_diagnostics, clock=steady)
         self.get_logger().info(f"estimator ready: {self.values['estimator.method'].upper()} (nonlinear) and KF (linear) "
                                "on (level, disturbance)")
 
@@ -164,6 +167,10 @@ class EstimatorNode(Node):
         else:
             level, message = DiagnosticStatus.OK, "ok"
         p, estimate = self.pairing, self.pairing.estimate()
+        outputs = (self.pub_estimate, self.pub_level, self.pub_disturbance, self.pub_diagnostics)
+        matched = publishers_matched(self)
+        inputs = matched and all(s.get_publisher_count() > 0 for s in self.inputs)
+        outputs = matched and subscribed_by(self, outputs, self.values["wait_for_subscribers"])
         status = diagnostic_status(
             self.get_fully_qualified_name(), "offset-free estimator", level, message,
             {"active_design_model": self.active_model, "level_estimate_m": estimate.level[self.active_model],
@@ -171,9 +178,11 @@ class EstimatorNode(Node):
              "stale": stale, "measurements": p.measurements, "rejected_measurements": p.rejected_measurements,
              "rejected_inlet_flows": p.rejected_flows, "superseded_measurements": p.superseded_measurements,
              "predicted_samples": p.predicted_samples,
-             "inputs_connected": all(s.get_publisher_count() > 0 for s in self.inputs) and publishers_matched(self)},
+             "inputs_connected": inputs, "outputs_connected": outputs},
         )
         self.pub_diagnostics.publish(diagnostic_array(self, status))
+        if inputs and outputs:
+            self.status_timer.timer_period_ns = int(STATUS_PERIOD * 1e9)
         self._last_problem = ""
 
 

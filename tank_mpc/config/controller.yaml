@@ -26,3 +26,4 @@
     mode: nmpc                        # nmpc | lmpc, switch at run time: ros2 param set /tank/controller mode lmpc
     estimate_timeout: 5.0             # an estimate older than this [s] is stale: safe input, ERROR
     estimate_wait: 0.5                # wall seconds a sample waits for its estimate
+    wait_for_subscribers: [""]        # node names that must subscribe to every controller topic (e.g. ["recorder"])

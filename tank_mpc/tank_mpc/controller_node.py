@@ -35,6 +35,7 @@ from builtin_interfaces.msg import Duration
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration as RclpyDuration
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message
@@ -51,8 +52,8 @@ from tank_mpc.supervisor import ERROR, OK, WARN, ControllerSupervisor, Decision
 from tank_plant.estimate import StateEstimate, finite_float
 from tank_plant.modes import MODES
 from tank_plant.params import package_config, read_parameter_files
-from tank_plant.ros.diagnostics import diagnostic_array, diagnostic_status
-from tank_plant.ros.graph import FirstDelivery, publishers_matched
+from tank_plant.ros.diagnostics import STARTUP_STATUS_PERIOD, diagnostic_array, diagnostic_status
+from tank_plant.ros.graph import FirstDelivery, publishers_matched, subscribed_by
 from tank_plant.ros.names import (
     CLOCK_SUBSCRIPTION_QOS, COMMAND_QOS, DATA_QOS, DEFAULT_NAMESPACE, LATCHED_QOS, Topics,
 )
@@ -83,6 +84,8 @@ CONTROLLER_SPECS = [
             read_only=True, choices=SOLVERS, kind=str),
     Setting("estimate_timeout", "an estimate older than this is stale", "s", minimum=1e-3),
     Setting("estimate_wait", "wall seconds a sample waits for its estimate", "s", minimum=0.0, maximum=60.0),
+    Setting("wait_for_subscribers", "node names (e.g. recorder) that must subscribe to every topic the controller "
+            "publishes before its status says outputs_connected", read_only=True),
     *MPCSettings.table().values(),
 ]
 
@@ -138,14 +141,14 @@ class ControllerNode(Node):
         if self.wall_clock:
             self.deadline_timer = self.create_timer(self.tank.T_s, self._on_wall_deadline, clock=steady,
                                                     autostart=False)
-        else:
-            self.create_timer(WATCHDOG_PERIOD, self._on_watchdog, clock=steady)
+        else:  # runs only while something is awaited (see _on_watchdog)
+            self.watchdog = self.create_timer(WATCHDOG_PERIOD, self._on_watchdog, clock=steady, autostart=False)
         # Timers that have work only now and then run only then (the flush of a throttled
         # reference status; the idle status until the first sample): a fleet of controllers
         # in one process does not wake up for nothing.
         self.reference_status_timer = self.create_timer(REFERENCE_STATUS_PERIOD, self._flush_reference_status,
                                                         clock=steady, autostart=False)
-        self.idle_timer = self.create_timer(1.0, self._on_idle_status, clock=steady)
+        self.idle_timer = self.create_timer(STARTUP_STATUS_PERIOD, self._on_idle_status, clock=steady)
         self.pub_mode.publish(String(data=self.supervisor.mode))
         self.get_logger().info(f"controller ready: mode={self.supervisor.mode}, N={self.supervisor.settings.N}, "
                                f"T_s={self.tank.T_s} s")
@@ -184,6 +187,8 @@ class ControllerNode(Node):
             self._on_wall_estimate()
         elif self.sample_timer is None:
             self._start_sampling()
+            if self.sample_timer is None:
+                self.watchdog.reset()  # it starts sampling once /clock has arrived
         elif self.due_since is not None:
             self._run_sample()
 
@@ -302,6 +307,7 @@ class ControllerNode(Node):
             # wait counts from then; on sim time the clock does not move while it is awaited.
             lead = 0.0 if self.get_clock().ros_time_is_active else SAMPLE_LEAD * self.tank.T_s
             self.due_since = time.monotonic() + lead
+            self.watchdog.reset()
 
     def _start_sampling(self) -> None:
         """The first estimate starts the sample timer (so it runs in phase with the
@@ -328,10 +334,15 @@ class ControllerNode(Node):
             self.first_clock = Time.from_msg(msg.clock, clock_type=self.get_clock().clock_type)
 
     def _on_watchdog(self) -> None:
+        """Sim time, every WATCHDOG_PERIOD wall s while something is awaited: /clock before
+        the first sample, or the estimate of a sample that has fallen due (at most
+        estimate_wait s); then it stops."""
         if self.sample_timer is None and self.estimate is not None:
             self._start_sampling()
         if self.due_since is not None and time.monotonic() - self.due_since >= self.parameter_values["estimate_wait"]:
             self._run_sample()
+        if self.sample_timer is not None and self.due_since is None:
+            self.watchdog.cancel()
 
     # -- the sample: one call to the supervisor, then messages out -------------------------
     def _run_sample(self) -> None:
@@ -360,14 +371,19 @@ class ControllerNode(Node):
         self._publish_status(LEVELS[decision.severity], solution.status, values)
 
     def _on_idle_status(self) -> None:
-        """Until the first sample, say once a second what the controller waits for."""
+        """Until the first sample, say every STARTUP_STATUS_PERIOD s what the controller waits
+        for: a reference, an estimate stream, its outputs reaching every discovered subscription
+        and the nodes of ``wait_for_subscribers``."""
         if self.supervisor.samples > 0:
             self.idle_timer.cancel()
         else:
+            outputs = (self.pub_flow, self.pub_prediction, self.pub_mode, self.pub_diagnostics)
             self._publish_status(DiagnosticStatus.WARN, "waiting for the first state estimate",
                                  {"mode": self.supervisor.mode, "reference_source": self.reference_source,
                                   "estimate_connected": self.sub_estimate.get_publisher_count() > 0
-                                  and publishers_matched(self)})
+                                  and publishers_matched(self),
+                                  "outputs_connected": publishers_matched(self) and subscribed_by(
+                                      self, outputs, self.parameter_values["wait_for_subscribers"])})
 
     def _publish_prediction(self, decision: Decision) -> None:
         msg = JointTrajectory()
@@ -408,7 +424,8 @@ def rclpy_duration(msg: Duration) -> RclpyDuration:
 
 
 def main(args: list[str] | None = None) -> int:
-    return run_node(ControllerNode, args)
+    # fair to every input under a flood (see tank_plant.ros.runner.events_executor)
+    return run_node(ControllerNode, args, executor_class=SingleThreadedExecutor)
 
 
 if __name__ == "__main__":

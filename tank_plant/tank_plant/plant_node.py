@@ -38,7 +38,7 @@ from tank_plant.params import package_config, read_parameter_files
 from tank_plant.process import PlantProcess, ValveSettings
 from tank_plant.estimate import finite_float
 from tank_plant.ros.diagnostics import diagnostic_array, diagnostic_status
-from tank_plant.ros.graph import publishers_matched
+from tank_plant.ros.graph import publishers_matched, subscribed_by
 from tank_plant.ros.names import DATA_QOS, DEFAULT_NAMESPACE, Topics
 from tank_plant.ros.parameters import (
     accepted, check_choices, declare_parameters, declare_tank_parameters, rejected,
@@ -51,6 +51,9 @@ CLOCK_MODES = ("realtime", "accelerated", "lockstep")
 #: While waiting for a command in lockstep, /clock is published again this often
 #: (wall seconds): the clock subscriptions of rclpy are best-effort.
 CLOCK_REPEAT = 0.05
+#: Until it starts, the plant checks this often [wall s] whether it may start (autostart).
+#: Once running in lockstep, its watchdog fires only while a command is late: CLOCK_REPEAT
+#: s (or lockstep.step_timeout, if shorter) after the sample began and again every as long.
 WATCHDOG_PERIOD = 0.005
 #: Until the first command: checked this often, logged at most once per WAITING_LOG_PERIOD [wall s].
 WAITING_CHECK_PERIOD = 0.5
@@ -134,7 +137,7 @@ class PlantNode(Node):
                 self.clock_step = Duration(seconds=values["clock_step"])
                 self.create_timer(values["clock_step"] / values["real_time_factor"], self._on_accelerated_tick,
                                   clock=steady)
-            self.create_timer(WATCHDOG_PERIOD, self._on_lockstep_watchdog, clock=steady)
+            self.watchdog = self.create_timer(WATCHDOG_PERIOD, self._on_lockstep_watchdog, clock=steady)
         self.get_logger().info(f"plant ready: clock_mode={self.mode}, h(0)={values['initial_level']} m, "
                                f"T_s={self.params.T_s} s")
 
@@ -276,13 +279,8 @@ class PlantNode(Node):
         """A controller and an estimator are connected, every publisher is matched with the
         subscriptions it has discovered, and the nodes named in ``lockstep.wait_for_subscribers``
         (e.g. the recorder) subscribe to every topic the plant publishes."""
-        if not (self.sub_command.get_publisher_count() > 0 and self._estimator_discovered() and publishers_matched(self)):
-            return False
-        for publisher in self._own_publishers():
-            nodes = {info.node_name for info in self.get_subscriptions_info_by_topic(publisher.topic_name)}
-            if any(name not in nodes for name in self.wait_for_subscribers):
-                return False
-        return True
+        return (self.sub_command.get_publisher_count() > 0 and self._estimator_discovered() and publishers_matched(self)
+                and subscribed_by(self, self._own_publishers(), self.wait_for_subscribers))
 
     def _estimator_discovered(self) -> bool:
         """A node subscribes to both the level and the applied inlet flow (an estimator needs
@@ -314,6 +312,7 @@ class PlantNode(Node):
         if self.mode == "lockstep":
             self._lockstep_begin_sample()
         else:
+            self.watchdog.cancel()  # accelerated: the clock tick does the rest
             self._publish_clock()
             self._publish_sample()
         return True
@@ -324,6 +323,8 @@ class PlantNode(Node):
         self.command_received = False
         self.waiting_since = time.monotonic()
         self._clock_sent = self.waiting_since
+        self.watchdog.timer_period_ns = round(min(CLOCK_REPEAT, self.step_timeout) * 1e9)
+        self.watchdog.reset()
 
     def _lockstep_advance(self) -> None:
         """The sample's command is in (or timed out): integrate to the next sample."""
@@ -352,7 +353,7 @@ class PlantNode(Node):
         if self.mode != "lockstep":
             return
         now = time.monotonic()
-        if now - self.waiting_since > self.step_timeout:
+        if now - self.waiting_since >= self.step_timeout:
             self.get_logger().warning(f"lockstep: no command within {self.step_timeout} s at t = {self.t} s; "
                                       "going on without it", throttle_duration_sec=1.0)
             self._lockstep_advance()

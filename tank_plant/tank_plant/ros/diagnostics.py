@@ -7,6 +7,12 @@ from typing import Any
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
 
+#: Wall seconds between a node's regular statuses on /diagnostics.
+STATUS_PERIOD = 1.0
+#: Wall seconds between its statuses while it waits for its connections (until the first
+#: sample), so that a run script sees a connected stack within this long.
+STARTUP_STATUS_PERIOD = 0.1
+
 
 def diagnostic_status(name: str, hardware_id: str, level: bytes, message: str, values: Mapping[str, Any]) -> DiagnosticStatus:
     return DiagnosticStatus(

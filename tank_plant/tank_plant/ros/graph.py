@@ -2,16 +2,29 @@
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from typing import Any
 
 from rclpy.node import Node
+from rclpy.publisher import Publisher
 
 
 def publishers_matched(node: Node) -> bool:
     """Every publisher of ``node`` is matched with every subscription of its topic that
     the node has discovered, so nothing it publishes now is lost to a late match."""
     return all(p.get_subscription_count() >= node.count_subscribers(p.topic_name) for p in node.publishers)
+
+
+def subscribed_by(node: Node, publishers: Iterable[Publisher], names: Iterable[str]) -> bool:
+    """Every node named in ``names`` (e.g. a recorder) subscribes to the topic of each of
+    ``publishers``, as far as ``node`` has discovered the graph. With
+    :func:`publishers_matched`, what ``node`` publishes now reaches them."""
+    names = [n for n in names if n]
+    for publisher in publishers:
+        subscribers = {info.node_name for info in node.get_subscriptions_info_by_topic(publisher.topic_name)}
+        if any(name not in subscribers for name in names):
+            return False
+    return True
 
 
 class FirstDelivery:
