@@ -168,9 +168,9 @@ def node_factories(tanks: Iterable[int], kinds: Sequence[str], mode: str, parame
 def executor_class(name: str):
     """The executor class of ``--executor`` NAME (events: rclpy's EventsExecutor)."""
     if name == "events":
-        from rclpy.experimental.events_executor import EventsExecutor
+        from tank_plant.ros.runner import events_executor
 
-        return EventsExecutor
+        return events_executor
     from rclpy.executors import SingleThreadedExecutor
 
     return SingleThreadedExecutor

@@ -31,6 +31,7 @@ import time
 
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import LivelinessPolicy, QoSProfile
 from rclpy.serialization import deserialize_message
@@ -149,7 +150,8 @@ class Recorder(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    return run_node(Recorder, args, drain=lambda recorder: sum(recorder.counts.values()))
+    return run_node(Recorder, args, drain=lambda recorder: sum(recorder.counts.values()),
+                    executor_class=SingleThreadedExecutor)  # its callbacks take the message info
 
 
 if __name__ == "__main__":

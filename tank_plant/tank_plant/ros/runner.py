@@ -9,7 +9,7 @@ from typing import Any
 
 import rclpy
 from rclpy.duration import Duration
-from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import Executor, ExternalShutdownException
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
@@ -38,10 +38,24 @@ def _drain(executor: Executor, handled: Callable[[], int]) -> None:
             count, idle_since = handled(), time.monotonic()
 
 
+def events_executor(**kwargs: Any) -> Executor:
+    """rclpy's EventsExecutor (``kwargs``: its own, e.g. ``context``): it dispatches
+    callbacks from C++, where the SingleThreadedExecutor rebuilds its wait set in Python at
+    every turn. It takes events first come, first served, so a flood on one subscription
+    delays everything queued behind it, where the SingleThreadedExecutor takes one message
+    of each ready entity per turn: the controller, which must keep its deadlines under a
+    flood of references, and the recorder, whose callbacks take the message info (which the
+    EventsExecutor does not pass), run in a SingleThreadedExecutor."""
+    from rclpy.experimental.events_executor import EventsExecutor
+
+    return EventsExecutor(**kwargs)
+
+
 def run_node(factory: Callable[[], Node], args: list[str] | None = None,
-             drain: Callable[[Node], int] | None = None) -> int:
+             drain: Callable[[Node], int] | None = None,
+             executor_class: Callable[[], Executor] = events_executor) -> int:
     """Create the node and spin it until Ctrl-C, SIGTERM or shutdown (see :func:`run_nodes`)."""
-    return run_nodes([factory], args, drain)
+    return run_nodes([factory], args, drain, executor_class)
 
 
 #: With ``drain``: after a signal, messages already received are handled until none
@@ -52,7 +66,7 @@ DRAIN_LIMIT = 3.0
 
 def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = None,
               drain: Callable[[Node], int] | None = None,
-              executor_class: Callable[[], Executor] = SingleThreadedExecutor) -> int:
+              executor_class: Callable[[], Executor] = events_executor) -> int:
     """Create the nodes, compose them in one executor (``executor_class()``), spin until
     Ctrl-C, SIGTERM or shutdown.
 
