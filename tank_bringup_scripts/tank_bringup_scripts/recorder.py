@@ -31,7 +31,6 @@ import time
 
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import LivelinessPolicy, QoSProfile
 from rclpy.serialization import deserialize_message
@@ -150,8 +149,7 @@ class Recorder(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    return run_node(Recorder, args, drain=lambda recorder: sum(recorder.counts.values()),
-                    executor_class=SingleThreadedExecutor)  # its callbacks take the message info
+    return run_node(Recorder, args, drain=lambda recorder: sum(recorder.counts.values()))
 
 
 if __name__ == "__main__":

@@ -9,7 +9,7 @@ from typing import Any
 
 import rclpy
 from rclpy.duration import Duration
-from rclpy.executors import Executor, ExternalShutdownException
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
@@ -39,13 +39,14 @@ def _drain(executor: Executor, handled: Callable[[], int]) -> None:
 
 
 def events_executor(**kwargs: Any) -> Executor:
-    """rclpy's EventsExecutor (``kwargs``: its own, e.g. ``context``): it dispatches
-    callbacks from C++, where the SingleThreadedExecutor rebuilds its wait set in Python at
-    every turn. It takes events first come, first served, so a flood on one subscription
-    delays everything queued behind it, where the SingleThreadedExecutor takes one message
-    of each ready entity per turn: the controller, which must keep its deadlines under a
-    flood of references, and the recorder, whose callbacks take the message info (which the
-    EventsExecutor does not pass), run in a SingleThreadedExecutor."""
+    """rclpy's EventsExecutor (``kwargs``: its own, e.g. ``context``), for the fleet: it
+    dispatches callbacks from C++, where the SingleThreadedExecutor rebuilds its wait set in
+    Python at every turn (in lockstep 5-6.5 ms a sample through the graph against 6-10 ms).
+    But it takes events first come, first served, so a flood on one subscription delays
+    everything queued behind it: under 15 000 setpoints a second the controller missed its
+    flows, and with the plant and the estimator in it a burst of 10 000 levels in a second
+    led to two published flows 0.02 m^3/s apart (1 of 6 runs). The SingleThreadedExecutor
+    takes one message of each ready entity per turn, so the nodes run in it by default."""
     from rclpy.experimental.events_executor import EventsExecutor
 
     return EventsExecutor(**kwargs)
@@ -53,7 +54,7 @@ def events_executor(**kwargs: Any) -> Executor:
 
 def run_node(factory: Callable[[], Node], args: list[str] | None = None,
              drain: Callable[[Node], int] | None = None,
-             executor_class: Callable[[], Executor] = events_executor) -> int:
+             executor_class: Callable[[], Executor] = SingleThreadedExecutor) -> int:
     """Create the node and spin it until Ctrl-C, SIGTERM or shutdown (see :func:`run_nodes`)."""
     return run_nodes([factory], args, drain, executor_class)
 
@@ -66,7 +67,7 @@ DRAIN_LIMIT = 3.0
 
 def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = None,
               drain: Callable[[Node], int] | None = None,
-              executor_class: Callable[[], Executor] = events_executor) -> int:
+              executor_class: Callable[[], Executor] = SingleThreadedExecutor) -> int:
     """Create the nodes, compose them in one executor (``executor_class()``), spin until
     Ctrl-C, SIGTERM or shutdown.
 
