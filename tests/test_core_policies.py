@@ -17,6 +17,7 @@ from tank_mpc.base import RecedingHorizonController
 from tank_mpc.lmpc import LMPC
 from tank_mpc.ltv import LTVMPC
 from tank_mpc.reference import ReferenceProfile
+from tank_mpc.schedule import WallSampleSchedule
 from tank_mpc.supervisor import ERROR, OK, WARN, ControllerSupervisor
 from tank_plant.estimate import StateEstimate
 from tank_plant.process import PlantProcess
@@ -248,6 +249,42 @@ def test_set_reference_clips_into_the_level_bounds():
     assert sup.reference.times == [0.0, 4.0, 8.0]
     assert sup.reference.levels == [MPC.h_max, 1.0, MPC.h_min]
     assert sup.step(0.0, estimate(1.0, flow=0.05)).reference == MPC.h_max
+
+
+# -- the controller's sample schedule on wall time -------------------------------------------
+WAIT = 0.5  # estimate_wait [s]
+
+
+def test_wall_schedule_solves_each_estimate_once_in_phase_with_its_arrival():
+    schedule = WallSampleSchedule(T_S, WAIT)
+    assert schedule.on_estimate(100.0) and schedule.sample == 0
+    assert schedule.deadline() == 100.0 + T_S + WAIT
+    assert schedule.on_estimate(100.0 + T_S + 0.03) and schedule.sample == 1  # a late estimate re-phases
+    assert schedule.phase == pytest.approx(100.03, abs=1e-12)
+    assert not schedule.on_estimate(100.0 + T_S + 0.05)  # a second estimate of sample 1: not solved, re-phases
+    assert schedule.deadline() == pytest.approx(100.05 + 2 * T_S + WAIT, abs=1e-12)
+
+
+def test_wall_schedule_deadline_solves_the_sample_due_now():
+    schedule = WallSampleSchedule(T_S, WAIT)
+    schedule.on_estimate(0.0)
+    schedule.on_deadline(T_S + WAIT)  # sample 1's estimate did not come
+    assert schedule.sample == 1 and schedule.deadline() == 2 * T_S + WAIT
+    schedule.on_deadline(5 * T_S + WAIT + 0.2)  # a stall of the process: the present sample, not each one missed
+    assert schedule.sample == 5
+    assert not schedule.on_estimate(5 * T_S + 0.01)  # sample 5 was solved at its deadline
+    assert schedule.on_estimate(6 * T_S)
+
+
+def test_wall_schedule_follows_a_new_estimate_wait_and_needs_an_estimate_first():
+    schedule = WallSampleSchedule(T_S, WAIT)
+    with pytest.raises(ValueError, match="before the first estimate"):
+        schedule.deadline()
+    schedule.on_estimate(0.0)
+    schedule.estimate_wait = 0.1
+    assert schedule.deadline() == T_S + 0.1
+    with pytest.raises(ValueError, match="sample time must be > 0"):
+        WallSampleSchedule(0.0, WAIT)
 
 
 # -- the estimator's sample pairing ----------------------------------------------------------

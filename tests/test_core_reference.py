@@ -1,12 +1,13 @@
 """Core: the piecewise-constant reference and its preview r_k = r(t + k*T_s)."""
 import math
+import re
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tank_mpc.reference import ReferenceProfile
+from tank_mpc.reference import MAX_TRAJECTORY_POINTS, ReferenceProfile, trajectory_profile
 
 PAPER = ReferenceProfile([0.0, 50.0, 300.0], [0.4, 1.6, 0.4])
 
@@ -108,3 +109,27 @@ def test_constant_and_clipped():
     assert np.array_equal(ReferenceProfile.constant(0.8).preview(123.0, 5, 2.0), np.full(5, 0.8))
     clipped = ReferenceProfile([0.0, 10.0], [-1.0, 3.0]).clipped(0.0, 2.0)
     assert clipped.levels == [0.0, 2.0] and clipped.times == [0.0, 10.0]
+
+
+# -- a trajectory message's points -> profile (tank_mpc.reference.trajectory_profile) --------
+def test_trajectory_profile_times_from_the_base():
+    profile = trajectory_profile(100.0, [(0.0, [1.2]), (120.0, [0.6, 9.9])])
+    assert profile.times == [100.0, 220.0] and profile.levels == [1.2, 0.6]
+
+
+@pytest.mark.parametrize('points,reason', [
+    ([], "it has no points"),
+    ([(0.0, [])], "a point without a finite positions[0] (level)"),
+    ([(0.0, [math.nan])], "a point without a finite positions[0] (level)"),
+    ([(0.0, [1.0]), (10.0, [math.inf])], "a point without a finite positions[0] (level)"),
+    ([(10.0, [1.0]), (10.0, [0.5])], "strictly increasing"),
+    ([(float(i), [1.0]) for i in range(MAX_TRAJECTORY_POINTS + 1)], f"more than {MAX_TRAJECTORY_POINTS}"),
+])
+def test_trajectory_profile_refuses_with_the_reason(points, reason):
+    with pytest.raises(ValueError, match=re.escape(reason)):
+        trajectory_profile(0.0, points)
+
+
+def test_trajectory_profile_takes_the_largest_allowed():
+    points = [(float(i), [0.5]) for i in range(MAX_TRAJECTORY_POINTS)]
+    assert len(trajectory_profile(0.0, points).times) == MAX_TRAJECTORY_POINTS

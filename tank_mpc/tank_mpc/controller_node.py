@@ -31,11 +31,9 @@ import inspect
 import math
 import time
 
-from builtin_interfaces.msg import Duration
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration as RclpyDuration
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message
@@ -46,7 +44,8 @@ from std_msgs.msg import Float64, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from tank_mpc.nmpc import SOLVERS, SQP_MAX_HORIZON
-from tank_mpc.reference import ReferenceProfile
+from tank_mpc.reference import MAX_TRAJECTORY_BYTES, MAX_TRAJECTORY_POINTS, ReferenceProfile, trajectory_profile
+from tank_mpc.schedule import WallSampleSchedule
 from tank_mpc.settings import MPCSettings
 from tank_mpc.supervisor import ERROR, OK, WARN, ControllerSupervisor, Decision
 from tank_plant.estimate import StateEstimate, finite_float
@@ -68,10 +67,6 @@ WATCHDOG_PERIOD = 0.005
 SAMPLE_LEAD = 0.25
 #: Shortest delay a one-shot timer is armed with [s] (a period of 0 would fire continuously).
 MIN_TIMER_DELAY = 1e-3
-#: A reference trajectory may have at most this many points; a serialized message larger than
-#: MAX_TRAJECTORY_BYTES (a generous bound for that many one-level points) is refused unread.
-MAX_TRAJECTORY_POINTS = 10_000
-MAX_TRAJECTORY_BYTES = 4096 + 128 * MAX_TRAJECTORY_POINTS
 #: Reference statuses on /diagnostics: at most one per this many wall seconds [s].
 REFERENCE_STATUS_PERIOD = 0.05
 #: Severity of a decision -> diagnostic level.
@@ -136,8 +131,7 @@ class ControllerNode(Node):
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         # Wall time or sim time, fixed at start-up (see the module docstring).
         self.wall_clock = not self.get_clock().ros_time_is_active
-        self.wall_phase: float | None = None  # time.monotonic() at which the estimate of sample 0 came
-        self.wall_sample = -1  # index of the last sample solved on wall time
+        self.schedule = WallSampleSchedule(self.tank.T_s, values["estimate_wait"])  # on wall time
         if self.wall_clock:
             self.deadline_timer = self.create_timer(self.tank.T_s, self._on_wall_deadline, clock=steady,
                                                     autostart=False)
@@ -167,6 +161,7 @@ class ControllerNode(Node):
             return rejected(str(exc))
         self.parameter_values = values
         self.supervisor.estimate_timeout = values["estimate_timeout"]
+        self.schedule.estimate_wait = values["estimate_wait"]
         event = self.supervisor.switch(values["mode"])
         if event:
             self._mode_event = event
@@ -210,30 +205,16 @@ class ControllerNode(Node):
         self._on_trajectory(deserialize_message(data, JointTrajectory))
 
     def _on_trajectory(self, msg: JointTrajectory) -> None:
-        if len(msg.points) > MAX_TRAJECTORY_POINTS:
-            self._reject_reference(f"rejected reference trajectory: {len(msg.points)} points, more than "
-                                   f"{MAX_TRAJECTORY_POINTS}")
-            return
-        if not msg.points:
-            self._reject_reference("rejected reference trajectory: it has no points")
-            return
         base = Time.from_msg(msg.header.stamp, clock_type=self.get_clock().clock_type)
         if base.nanoseconds == 0:
             base = self.get_clock().now()
-        times, levels = [], []
-        for point in msg.points:
-            level = finite_float(point.positions[0]) if len(point.positions) else None
-            if level is None:
-                self._reject_reference("rejected reference trajectory: a point without a finite positions[0] (level)")
-                return
-            times.append((base + rclpy_duration(point.time_from_start)).nanoseconds / 1e9)
-            levels.append(level)
+        points = [(RclpyDuration.from_msg(p.time_from_start).nanoseconds / 1e9, p.positions) for p in msg.points]
         try:
-            profile = ReferenceProfile(times, levels)
+            profile = trajectory_profile(base.nanoseconds / 1e9, points)
         except ValueError as exc:
             self._reject_reference(f"rejected reference trajectory: {exc}")
             return
-        self._set_reference(profile, f"trajectory ({len(times)} points)")
+        self._set_reference(profile, f"trajectory ({len(points)} points)")
 
     def _reject_reference(self, reason: str) -> None:
         """A reference that cannot be used: the previous one stays; the reason is logged
@@ -271,30 +252,18 @@ class ControllerNode(Node):
 
     # -- timing of the sample on wall time -------------------------------------------------
     def _on_wall_estimate(self) -> None:
-        """The estimate of sample n = round((now - phase)/T_s) re-sets the phase to its own
-        arrival and, unless sample n has been solved already, is solved now."""
-        now, T_s = time.monotonic(), self.tank.T_s
-        n = 0 if self.wall_phase is None else round((now - self.wall_phase) / T_s)
-        self.wall_phase = now - n * T_s
-        if n > self.wall_sample:
-            self.wall_sample = n
+        if self.schedule.on_estimate(time.monotonic()):
             self._run_sample()
         self._arm_wall_deadline()
 
     def _on_wall_deadline(self) -> None:
-        """No estimate within ``estimate_wait`` of the next sample's instant: that sample
-        (or, after a stall of the process, the one of the present instant) is solved with
-        the last estimate; the supervisor judges its age."""
-        T_s, wait = self.tank.T_s, self.parameter_values["estimate_wait"]
-        due_now = round((time.monotonic() - wait - self.wall_phase) / T_s)
-        self.wall_sample = max(self.wall_sample + 1, due_now)
+        self.schedule.on_deadline(time.monotonic())
         self._run_sample()
         self._arm_wall_deadline()
 
     def _arm_wall_deadline(self) -> None:
-        """One shot at phase + (n + 1)*T_s + estimate_wait, n the last sample solved."""
-        due = self.wall_phase + (self.wall_sample + 1) * self.tank.T_s + self.parameter_values["estimate_wait"]
-        delay = max(due - time.monotonic(), MIN_TIMER_DELAY)
+        """One shot at the schedule's next deadline."""
+        delay = max(self.schedule.deadline() - time.monotonic(), MIN_TIMER_DELAY)
         self.deadline_timer.timer_period_ns = round(delay * 1e9)
         self.deadline_timer.reset()
 
@@ -332,6 +301,7 @@ class ControllerNode(Node):
     def _on_clock(self, msg: ClockMsg) -> None:
         if self.first_clock is None:
             self.first_clock = Time.from_msg(msg.clock, clock_type=self.get_clock().clock_type)
+            self.destroy_subscription(self.clock_subscription)  # only the first one is needed
 
     def _on_watchdog(self) -> None:
         """Sim time, every WATCHDOG_PERIOD wall s while something is awaited: /clock before
@@ -419,13 +389,8 @@ class FirstDeliveryCallback:
             self.callback(msg)
 
 
-def rclpy_duration(msg: Duration) -> RclpyDuration:
-    return RclpyDuration(seconds=msg.sec, nanoseconds=msg.nanosec)
-
-
 def main(args: list[str] | None = None) -> int:
-    # fair to every input under a flood (see tank_plant.ros.runner.events_executor)
-    return run_node(ControllerNode, args, executor_class=SingleThreadedExecutor)
+    return run_node(ControllerNode, args)
 
 
 if __name__ == "__main__":

@@ -16,6 +16,29 @@ import numpy as np
 
 #: Two breakpoint times closer than this [s] are the same instant.
 TIME_RESOLUTION = 1e-9
+#: A reference trajectory may have at most this many points; a serialized message larger than
+#: MAX_TRAJECTORY_BYTES (a generous bound for that many one-level points) is refused unread.
+MAX_TRAJECTORY_POINTS = 10_000
+MAX_TRAJECTORY_BYTES = 4096 + 128 * MAX_TRAJECTORY_POINTS
+
+
+def trajectory_profile(base: float, points: Sequence[tuple[float, Sequence[float]]]) -> "ReferenceProfile":
+    """The profile of a trajectory message: point i at ``base`` + its time from start [s],
+    its level ``positions[0]`` [m]. ``points``: (time from start [s], positions) per point.
+    Raises ValueError with the reason the trajectory cannot be used (too many points, none,
+    a point without a finite level, times not increasing); the caller keeps its reference."""
+    if len(points) > MAX_TRAJECTORY_POINTS:
+        raise ValueError(f"{len(points)} points, more than {MAX_TRAJECTORY_POINTS}")
+    if not points:
+        raise ValueError("it has no points")
+    times, levels = [], []
+    for offset, positions in points:
+        level = float(positions[0]) if len(positions) else math.nan
+        if not math.isfinite(level):
+            raise ValueError("a point without a finite positions[0] (level)")
+        times.append(base + offset)
+        levels.append(level)
+    return ReferenceProfile(times, levels)
 
 
 class ReferenceProfile:
