@@ -49,7 +49,8 @@ class Monitor:
         self.plant = expand_topic_name("plant", "probe", namespace)
         self.plant_sample: tuple[float, float] | None = None  # (sim time [s], true level [m]) of the latest sample
         self.samples: list[ProgressLine] = []  # one per sample the controller has solved
-        self.node.create_subscription(DiagnosticArray, Topics.DIAGNOSTICS, self._on_diagnostics, DATA_QOS)
+        self.diagnostics = self.node.create_subscription(DiagnosticArray, Topics.DIAGNOSTICS, self._on_diagnostics,
+                                                         DATA_QOS)
         self.start_client = self.node.create_client(Trigger, expand_topic_name("plant/start", "probe", namespace))
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
@@ -106,6 +107,8 @@ class Monitor:
         time), else the latest sample at most once per PROGRESS_PERIOD wall seconds. A
         sample is printed once, and nothing before the first one."""
         printed, last = 0, 0.0
+        if self.quiet:  # nothing to show: the statuses of every sample need not be read
+            self.node.destroy_subscription(self.diagnostics)
         while not done():
             check()
             self.spin()
