@@ -1,12 +1,13 @@
 """The ROS 2 part of the benchmark: the graph's wall time in lockstep (each mode, start-up
 included, and per sample), the real-time loop's latency and timer jitter, each node's
-memory, and a fleet of tanks; their targets (issue 11) for :mod:`bench.report`.
+memory, and a fleet of 100 tanks by the fleet command; their targets (issue 11) for :mod:`bench.report`.
 
 Every measurement starts real node processes in a ROS domain of its own with
 localhost-only discovery, and stops them (SIGINT, then SIGKILL).
 """
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -32,8 +33,8 @@ NODE_MODULES = {
 }
 LATENCY_SAMPLE_TIME = 0.1  # s: a fast loop, to get many samples in little time
 LATENCY_DURATION = 60.0  # s of wall time
-FLEET_SIZES = (1, 5, 10, 20)
-FLEET_DURATION = 16.0  # s of wall time once every tank runs
+#: Wall seconds of steady running of the fleet (the fleet command's window, after its warm-up).
+FLEET_DURATION = 100.0
 #: s of the paper scenario in the short and the long lockstep run of the per-sample cost
 #: (the long one runs on at 0.4 m after the scenario's 400 s: 1000 samples, so that the
 #: spread of the start-up, about a second, moves the per-sample cost by about 1 ms at most).
@@ -187,39 +188,17 @@ def realtime_loop(domain: int, work: Path) -> dict:
     }
 
 
-def fleet(k: int, domain: int, work: Path) -> dict:
-    """``k`` tanks in real time (T_s = 2 s), each its own namespace and one composed process."""
-    env = _env(domain)
-    namespaces = [f"/tank{i}" for i in range(k)]
-    observer = Observer(domain, namespaces)
-    t0 = time.monotonic()
-    processes = [_start("tank_bringup_scripts.composed", ["-r", f"__ns:={ns}"], env, work / f"fleet{k}_{i}.log")
-                 for i, ns in enumerate(namespaces)]
-    try:
-        deadline = time.monotonic() + 180.0
-        while any(not observer.arrivals[ns]["inlet_flow"] for ns in namespaces):
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"fleet of {k}: not every tank published a flow within 180 s")
-            observer.spin_for(0.2)
-        startup = time.monotonic() - t0
-        for ns in namespaces:
-            for key in observer.arrivals[ns]:
-                observer.arrivals[ns][key].clear()
-        observer.spin_for(FLEET_DURATION)
-        rss = [psutil.Process(p.pid).memory_info().rss / 2**20 for p in processes]
-    finally:
-        _stop(processes)
-        observer.close()
-    latencies, missed, samples = [], 0, 0
-    for ns in namespaces:
-        a = observer.arrivals[ns]
-        lat, miss = loop_latencies(a["level"][:-1], a["inlet_flow"], 1.0)
-        latencies += lat
-        missed += miss
-        samples += len(a["level"][:-1])
-    return {"tanks": k, "startup_s": startup, "samples": samples, "missed_deadlines": missed,
-            "latency_s": _distribution(latencies), "rss_per_process_mb": float(np.mean(rss)),
-            "rss_total_mb": float(np.sum(rss))}
+def fleet(domain: int, work: Path) -> dict:
+    """FLEET_RSS_TANKS tanks with NMPC in real time (T_s = 2 s) by the fleet command
+    (``python -m tank_bringup_scripts.fleet``: the nodes of many tanks composed in each
+    process, its watcher outside the fleet), FLEET_DURATION s of steady running: its run
+    from the JSON it writes (missed samples, latency, CPU per tank-sample, RSS)."""
+    report = work / "fleet.json"
+    with open(work / "fleet.log", "w") as log:
+        subprocess.run([sys.executable, "-m", "tank_bringup_scripts.fleet", "--tanks", str(FLEET_RSS_TANKS),
+                        "--mode", "nmpc", "--duration", f"{FLEET_DURATION:g}", "--domain-id", str(domain),
+                        "--json", str(report)], env=_env(domain), check=True, stdout=log, stderr=log)
+    return json.loads(report.read_text())["runs"][0]
 
 
 def run(results: dict) -> None:
@@ -232,7 +211,7 @@ def run(results: dict) -> None:
         ros["lockstep"] = {mode: lockstep(mode, DOMAIN_BASE + i) for i, mode in enumerate(modes)}
         domain = DOMAIN_BASE + len(modes)
         ros["realtime"] = realtime_loop(domain, work)
-        ros["fleet"] = [fleet(k, domain + 1 + i, work) for i, k in enumerate(FLEET_SIZES)]
+        ros["fleet"] = fleet(domain + 1, work)
     results["ros"] = ros
 
 
@@ -266,13 +245,14 @@ def targets(ros: dict) -> list[dict]:
         out.append(_outcome(f"rss[{node}]", f"RSS of the {node} node after warm-up and {LATENCY_DURATION:.0f} s "
                             "(earlier benchmark's bound)", max(rss, rt["rss_after_warmup_mb"][node]), "<=",
                             NODE_RSS_TARGET_MB, "MB", f"realtime.rss_end_mb.{node}", primary=False))
-    biggest = max(ros["fleet"], key=lambda f: f["tanks"])
-    out.append(_outcome(f"fleet_missed[{biggest['tanks']}]", f"{biggest['tanks']} tanks with NMPC in real time: "
-                        "missed samples", biggest["missed_deadlines"], "==", 0, "count", "fleet.missed_deadlines"))
-    out.append(_outcome(f"fleet_rss_per_tank[{biggest['tanks']}]", f"RSS per tank, {biggest['tanks']} tanks "
+    fl = ros["fleet"]
+    out.append(_outcome(f"fleet_missed[{fl['tanks']}]", f"{fl['tanks']} tanks with NMPC in real time (fleet command, "
+                        f"{fl['duration_s']:.0f} s): missed samples", fl["missed_samples"], "==", 0, "count",
+                        "fleet.missed_samples"))
+    out.append(_outcome(f"fleet_rss_per_tank[{fl['tanks']}]", f"RSS per tank, {fl['tanks']} tanks "
                         f"(issue 11: {FLEET_RSS_TANKS} tanks in {FLEET_RSS_TARGET_MB / 1e3:g} GB)",
-                        biggest["rss_total_mb"] / biggest["tanks"], "<=", FLEET_RSS_TARGET_MB / FLEET_RSS_TANKS,
-                        "MB", "fleet.rss_total_mb"))
+                        fl["rss_per_tank_mb"], "<=", FLEET_RSS_TARGET_MB / FLEET_RSS_TANKS, "MB",
+                        "fleet.rss_per_tank_mb"))
     return out
 
 
@@ -301,18 +281,19 @@ def markdown_lines(ros: dict) -> list[str]:
               f"| controller timer jitter | {dist(rt['controller_timer_jitter_s'])} |", "",
               "| node | RSS after warm-up [MB] | RSS at the end [MB] |", "|---|---|---|"]
     lines += [f"| {n} | {rt['rss_after_warmup_mb'][n]:.1f} | {rt['rss_end_mb'][n]:.1f} |" for n in rt["rss_end_mb"]]
-    lines += ["", "Fleet (each tank one composed process, own namespace, T_s = 2 s, real time):", "",
-              "| tanks | start-up [s] | samples | missed | latency median / p99 / max [ms] | RSS per process [MB] "
-              "| RSS total [MB] |", "|---|---|---|---|---|---|---|"]
-    lines += [f"| {f['tanks']} | {f['startup_s']:.1f} | {f['samples']} | {f['missed_deadlines']} | "
-              f"{dist(f['latency_s'])} | {f['rss_per_process_mb']:.0f} | {f['rss_total_mb']:.0f} |"
-              for f in ros["fleet"]]
+    fl, lat = ros["fleet"], ros["fleet"]["latency_s"]
+    latency = f"{lat['p50'] * 1e3:.2f} / {lat['p99'] * 1e3:.2f} / {lat['max'] * 1e3:.2f}" if lat["n"] else "-"
+    lines += ["", "Fleet (the fleet command: several tanks' nodes composed per process, each tank its own "
+              "namespace, T_s = 2 s, real time):", "",
+              "| tanks | processes | start-up [s] | window [s] | samples | missed | latency p50 / p99 / max [ms] "
+              "| CPU per tank-sample [ms] | RSS total [MB] | RSS per tank [MB] |", "|---|---|---|---|---|---|---|---|---|---|",
+              f"| {fl['tanks']} | {fl['processes']} | {fl['startup_s']:.1f} | {fl['duration_s']:.0f} | {fl['samples']} | "
+              f"{fl['missed_samples']} | {latency} | {fl['cpu_per_tank_sample_ms']:.2f} | {fl['rss_total_mb']:.0f} | "
+              f"{fl['rss_per_tank_mb']:.1f} |"]
     return lines + [""]
 
 
 if __name__ == "__main__":
-    import json
-
     out: dict = {}
     run(out)
     print(json.dumps(out, indent=2))
