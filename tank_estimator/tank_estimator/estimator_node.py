@@ -167,10 +167,10 @@ class EstimatorNode(Node):
         else:
             level, message = DiagnosticStatus.OK, "ok"
         p, estimate = self.pairing, self.pairing.estimate()
-        outputs = (self.pub_estimate, self.pub_level, self.pub_disturbance, self.pub_diagnostics)
         matched = publishers_matched(self)
         inputs = matched and all(s.get_publisher_count() > 0 for s in self.inputs)
-        outputs = matched and subscribed_by(self, outputs, self.values["wait_for_subscribers"])
+        outputs = matched and subscribed_by(self, (self.pub_estimate, self.pub_level, self.pub_disturbance,
+                                                   self.pub_diagnostics), self.values["wait_for_subscribers"])
         status = diagnostic_status(
             self.get_fully_qualified_name(), "offset-free estimator", level, message,
             {"active_design_model": self.active_model, "level_estimate_m": estimate.level[self.active_model],

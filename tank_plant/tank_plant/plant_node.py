@@ -163,6 +163,8 @@ class PlantNode(Node):
                 )
             elif p.name == "lockstep.step_timeout":
                 self.step_timeout = p.value
+                if self.mode == "lockstep" and self.running:
+                    self._set_watchdog_period()
         return accepted()
 
     def _disturbance_at(self, t: float) -> float:
@@ -310,6 +312,7 @@ class PlantNode(Node):
         self.running = True
         self.get_logger().info(f"{self.mode}: started")
         if self.mode == "lockstep":
+            self._set_watchdog_period()
             self._lockstep_begin_sample()
         else:
             self.watchdog.cancel()  # accelerated: the clock tick does the rest
@@ -323,8 +326,12 @@ class PlantNode(Node):
         self.command_received = False
         self.waiting_since = time.monotonic()
         self._clock_sent = self.waiting_since
-        self.watchdog.timer_period_ns = round(min(CLOCK_REPEAT, self.step_timeout) * 1e9)
         self.watchdog.reset()
+
+    def _set_watchdog_period(self) -> None:
+        """Lockstep, running: the watchdog fires CLOCK_REPEAT s (or step_timeout, if shorter)
+        after a sample began, and again every as long while its command is awaited."""
+        self.watchdog.timer_period_ns = round(min(CLOCK_REPEAT, self.step_timeout) * 1e9)
 
     def _lockstep_advance(self) -> None:
         """The sample's command is in (or timed out): integrate to the next sample."""
