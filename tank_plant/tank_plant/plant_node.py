@@ -127,6 +127,7 @@ class PlantNode(Node):
             self._wall_start = time.monotonic()
             self.create_timer(self.params.T_s, self._on_realtime_sample, clock=steady)
             self._publish_sample()
+            self._on_waiting_for_command()  # it runs from now on: said at once, not after the first check
         else:  # sim time: paused until started (autostart or ~/start), so no sample is lost to start-up
             self.running = False
             self.waiting_since = 0.0
