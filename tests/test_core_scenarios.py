@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+import yaml
 
 from tank_bringup_scripts import compare, run, simulate
 from tank_bringup_scripts.cli import add_configuration_arguments, load_configuration
@@ -218,6 +219,22 @@ def test_run_parameters_carry_the_disturbance_profile(tmp_path):
     assert plant['stop_time'] == 500.0
     paper = run.run_parameters(run.build_parser().parse_args([]), configuration(), None)['/**/plant']
     assert paper['ros__parameters']['disturbance_profile.values'] == [0.0]  # the zero profile, no empty array
+
+
+def test_run_wait_for_subscriber_holds_the_plant_estimator_and_controller(tmp_path):
+    """--wait-for-subscriber NODE (and the recorder of --bag): the plant starts, and the estimator
+    and the controller say outputs_connected, only once NODE subscribes to what each publishes,
+    so NODE gets the first sample's estimate and flow too; without either, nobody waits."""
+    args = run.build_parser().parse_args(['--wait-for-subscriber', 'topic_echo'])
+    values = {n: v['ros__parameters'] for n, v in run.run_parameters(args, load_configuration(args), tmp_path / 'bag').items()}
+    assert values['/**/plant']['lockstep.wait_for_subscribers'] == ['recorder', 'topic_echo']
+    assert '&' not in yaml.safe_dump(values), 'rcl refuses YAML aliases in a params file'
+    for node in ('estimator', 'controller'):
+        assert values[f'/**/{node}']['wait_for_subscribers'] == ['recorder', 'topic_echo'], node
+    args = run.build_parser().parse_args([])
+    values = {n: v['ros__parameters'] for n, v in run.run_parameters(args, load_configuration(args), None).items()}
+    assert values['/**/plant']['lockstep.wait_for_subscribers'] == ['']
+    assert 'wait_for_subscribers' not in values['/**/controller'] and 'wait_for_subscribers' not in values['/**/estimator']
 
 
 def test_a_plant_file_with_other_than_tank_parameters_is_refused(tmp_path, capsys):

@@ -41,13 +41,16 @@ def _echo(tanks: int, env: dict[str, str], log) -> Echo:
     return echo
 
 
-def _walls(echo: Echo, tank: int, name: str) -> list[tuple[float, float]]:
-    """(receipt wall time [s], value) of every message of /tankN/NAME."""
-    return [(m["wall"], m["data"]["data"]) for m in echo.messages(f"/tank{tank}/{name}")]
+def _receipts(echo: Echo, tank: int, name: str) -> list[tuple[float, float]]:
+    """(receipt time [s] on CLOCK_MONOTONIC, value) of every message of /tankN/NAME: the plants
+    sample on the steady clock, and the wall clock may be slewed: in one run, for minutes, the
+    plants' 2 s samples came 2.010 s apart on the wall clock in every tank, so a 12 s window
+    of wall time held only 5 of them)."""
+    return [(m["monotonic"], m["data"]["data"]) for m in echo.messages(f"/tank{tank}/{name}")]
 
 
 def _flowing(echo: Echo, tanks: int) -> bool:
-    return all(_walls(echo, k, "inlet_flow") for k in range(1, tanks + 1))
+    return all(_receipts(echo, k, "inlet_flow") for k in range(1, tanks + 1))
 
 
 def _judge(echo: Echo, tanks: int, start: float, end: float) -> dict[int, list[str]]:
@@ -55,8 +58,8 @@ def _judge(echo: Echo, tanks: int, start: float, end: float) -> dict[int, list[s
     them, gaps between levels, fewer levels than samples in the window, flows out of bounds."""
     problems = {}
     for k in range(1, tanks + 1):
-        levels = [t for t, _ in _walls(echo, k, "level") if start <= t < end]
-        flows = _walls(echo, k, "inlet_flow")
+        levels = [t for t, _ in _receipts(echo, k, "level") if start <= t < end]
+        flows = _receipts(echo, k, "inlet_flow")
         found = [f"no flow within T_s/2 of the level at {t - start:.2f} s" for t in levels
                  if not any(t < f <= t + T_S / 2 for f, _ in flows)]
         found += [f"gap of {b - a:.2f} s between levels" for a, b in zip(levels, levels[1:]) if b - a > 1.5 * T_S]
@@ -70,12 +73,12 @@ def _judge(echo: Echo, tanks: int, start: float, end: float) -> dict[int, list[s
 
 def _watch(echo: Echo, tanks: int, alive) -> tuple[float, float]:
     """Wait for every tank's flows, the warm-up and the window (the fleet alive all along): the
-    window, in the echo's receipt wall time."""
+    window, on CLOCK_MONOTONIC (the echo's receipt times)."""
     wait_for(lambda: _flowing(echo, tanks) or not alive(), STARTUP, "every tank's first flow")
     assert alive(), "the fleet died during start-up"
-    start = time.time() + WARMUP
+    start = time.monotonic() + WARMUP
     end = start + WINDOW
-    wait_for(lambda: time.time() > end + T_S / 2 or not alive(), WARMUP + WINDOW + T_S, "the end of the window")
+    wait_for(lambda: time.monotonic() > end + T_S / 2 or not alive(), WARMUP + WINDOW + T_S, "the end of the window")
     assert alive(), "the fleet died during the window"
     return start, end
 

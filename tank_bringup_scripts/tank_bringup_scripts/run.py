@@ -152,6 +152,9 @@ def run_parameters(args: argparse.Namespace, config, bag: Path | None) -> dict:
     """The parameters of this run, per node, as a ROS parameter file."""
     sim_time = args.clock != "realtime"
     s, sc = config.settings, config.scenario
+    # the nodes that must subscribe to every topic before the plant starts: the recorder, and
+    # those of --wait-for-subscriber (each node's first messages reach them too)
+    subscribers = (["recorder"] if bag is not None else []) + args.wait_for_subscriber
     nodes = {
         "/**": {"use_sim_time": sim_time},
         "/**/plant": {
@@ -160,8 +163,7 @@ def run_parameters(args: argparse.Namespace, config, bag: Path | None) -> dict:
             "disturbance_start": sc.disturbance_start, "noise_std": sc.noise_std, "seed": sc.seed,
             **disturbance_profile_parameters(sc.disturbance_profile),
             "stop_time": float(sc.duration), "lockstep.autostart": False,
-            "lockstep.wait_for_subscribers": (["recorder"] if bag is not None else []) + args.wait_for_subscriber
-            or [""],
+            "lockstep.wait_for_subscribers": list(subscribers) or [""],
         },
         "/**/estimator": {"estimator.method": config.estimator},
         "/**/controller": {"mode": args.mode, "mpc.horizon": s.N, "mpc.weight_tracking": s.Q_x,
@@ -169,9 +171,10 @@ def run_parameters(args: argparse.Namespace, config, bag: Path | None) -> dict:
         "/**/reference_publisher": {"scenario.reference_times": [float(t) for t in sc.reference.times],
                                     "scenario.reference_levels": [float(v) for v in sc.reference.levels]},
     }
+    if subscribers:
+        for node in ("estimator", "controller"):  # their first messages reach the subscribers too
+            nodes[f"/**/{node}"]["wait_for_subscribers"] = list(subscribers)  # a copy: no YAML alias
     if bag is not None:
-        for node in ("estimator", "controller"):  # the recorder gets their first messages too
-            nodes[f"/**/{node}"]["wait_for_subscribers"] = ["recorder"]
         waits = [t for node in NODE_TOPICS.values() for t in node]
         if args.clock != "realtime":
             waits.append("/clock")
@@ -216,7 +219,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="discover peers on the network too (default: localhost only)")
     parser.add_argument("--wait-for-subscriber", action="append", default=[], metavar="NODE",
                         help="lockstep, accelerated: start the plant only once the node named NODE (e.g. your own "
-                             "recorder or monitor) subscribes to every plant topic; may be repeated")
+                             "recorder or monitor) subscribes to every topic of the plant, the estimator "
+                             "and the controller; may be repeated")
     parser.add_argument("--timeout", type=float, default=120.0, help="wall seconds allowed for start-up")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     add_configuration_arguments(parser)

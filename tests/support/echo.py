@@ -47,7 +47,7 @@ def main() -> int:
                 qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, durability=durability)
 
                 def callback(msg, topic=topic, type_name=type_name):
-                    print(json.dumps({"topic": topic, "type": type_name, "wall": time.time(),
+                    print(json.dumps({"topic": topic, "type": type_name, "wall": time.time(), "monotonic": time.monotonic(),
                                       "clock": node.get_clock().now().nanoseconds / 1e9,
                                       "data": to_dict(msg)}, default=str), flush=True)
 
