@@ -6,14 +6,12 @@ from __future__ import annotations
 
 import signal
 import sys
-from collections import defaultdict
 from pathlib import Path
 
 import pytest
 import yaml
-from mcap.reader import make_reader
-from mcap_ros2.decoder import DecoderFactory
 
+from support.bags import PER_SAMPLE, read_mcap
 from support.limits import CONTROLLER_DEFAULTS, T_S
 from support.probe import Probe
 from support.processes import NodeProcess, wait_for
@@ -23,26 +21,6 @@ from support.limits import PAPER_MODES as MODES
 pytestmark = pytest.mark.ros
 
 NS = "/tank"
-#: Published once per sample: plant (3), estimator (3), controller (2); plus one /diagnostics
-#: status per sample of the plant and of the controller.
-PER_SAMPLE = ("level", "true_level", "applied_inlet_flow", "state_estimate", "level_estimate",
-              "disturbance_estimate", "inlet_flow", "predicted_level")
-
-
-def read_mcap(bag: Path) -> dict[str, list[tuple[int, int, object]]]:
-    """topic -> [(log time, publish time, decoded message)] in log-time order; /diagnostics split
-    into ``diagnostics:<status name>`` for each status it carries."""
-    out: dict[str, list] = defaultdict(list)
-    (path,) = bag.glob("*.mcap")
-    with path.open("rb") as f:
-        for _, channel, message, ros in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
-            if channel.topic == "/diagnostics":
-                for status in ros.status:
-                    values = {kv.key: kv.value for kv in status.values}
-                    out[f"diagnostics:{status.name}"].append((message.log_time, message.publish_time, values))
-            else:
-                out[channel.topic].append((message.log_time, message.publish_time, ros))
-    return out
 
 
 @pytest.mark.parametrize("mode", MODES)

@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 
+from support.bags import PER_SAMPLE, PLANT_PER_SAMPLE, read_mcap
 from support.limits import DQ_MAX, MPC, Q_MAX, Q_MIN, T_S, TOL
 from support.processes import Echo, stop_all, wait_for
 from support.runs import run_to_end
@@ -58,7 +59,8 @@ def test_realtime_one_command_per_sample(ros_env, tmp_path, stop_at_teardown):
 
 def test_run_script_accelerated(ros_env, tmp_path):
     """``run --clock accelerated --rate 10 --duration 60``: every sample in the CSV, the tank
-    at its initial steady state (the paper's h(0), the reference until its first step) from the start."""
+    at its initial steady state (the paper's h(0), the reference until its first step) from the
+    start, the bag stamped by sample."""
     bag, csv = tmp_path / "bag", tmp_path / "run.csv"
     argv = [sys.executable, "-m", "tank_bringup_scripts.run", "--mode", "nmpc", "--scenario", "paper",
             "--clock", "accelerated", "--rate", "10", "--duration", "60", "--bag", str(bag), "--csv", str(csv),
@@ -74,3 +76,18 @@ def test_run_script_accelerated(ros_env, tmp_path):
     holding = result.t <= first_step - (MPC.N - 1) * T_S
     assert holding.sum() >= 10 and np.all(np.abs(result.level[holding] - paper.initial_level) < 1e-3), result.level
     assert np.all(np.abs(np.diff(result.inlet_flow)) <= DQ_MAX + TOL)
+    # the bag, read as Foxglove reads it, is stamped by sample: the plant's messages of sample k at
+    # t_k exactly (published with its /clock), the estimator's and the controller's at t_k plus the
+    # loop's latency on the running sim clock, never in the next sample. (At the stop time, 60 s,
+    # the plant takes no sample; the controller's sample timer still fires and commands once more.)
+    topics = read_mcap(bag)
+    T_ns, samples = round(T_S * 1e9), round(60 / T_S)
+    for name in PER_SAMPLE:
+        stamps = [log for log, _, _ in topics[f"/tank/{name}"]]
+        logs = [log for log in stamps if log < samples * T_ns]
+        assert len(logs) == samples and len(stamps) - samples <= 1, (name, [t / 1e9 for t in stamps])
+        late = [log - k * T_ns for k, log in enumerate(logs)]
+        if name in PLANT_PER_SAMPLE:
+            assert late == [0] * samples, (name, late)
+        else:
+            assert all(0 <= d < T_ns // 2 for d in late), (name, late)

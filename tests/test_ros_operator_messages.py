@@ -11,17 +11,21 @@ import yaml
 from std_msgs.msg import Float64
 
 from support.probe import Probe
+from tank_plant.plant_node import WAITING_LOG_PERIOD
 from support.processes import NodeProcess, start_node, wait_for
 
 pytestmark = pytest.mark.ros
 
 FAST = {"sample_time": 0.2}  # s: a fast real-time loop, so the test takes seconds
+#: The plant's WARN while it waits for its first command; group 1: its log stamp [s].
+WAITING = re.compile(r"\[WARN\] \[([0-9.]+)\] \[tank\.plant\]: waiting for the first command on /tank/inlet_flow")
 
 
 def test_plant_logs_waiting_failsafe_engaged_and_released(ros_env, tmp_path, stop_at_teardown):
     plant = start_node("plant", ros_env, tmp_path, params={"clock_mode": "realtime", "command_timeout": 0.5, **FAST})
     stop_at_teardown.append(plant)
     wait_for(lambda: "fail-safe engaged" in plant.output(), 30, "the plant's fail-safe log")
+    wait_for(lambda: len(WAITING.findall(plant.output())) >= 2, 3 * WAITING_LOG_PERIOD, "the second waiting WARN")
     probe = Probe(ros_env, "commander")
     try:
         publisher = probe.publisher("/tank/inlet_flow", Float64)
@@ -32,8 +36,9 @@ def test_plant_logs_waiting_failsafe_engaged_and_released(ros_env, tmp_path, sto
         probe.close()
     plant.stop()
     log = plant.output()
-    waiting = re.findall(r"\[WARN\].*waiting for the first command on /tank/inlet_flow", log)
-    assert len(waiting) >= 1
+    # throttled: checked every WAITING_CHECK_PERIOD, said once per WAITING_LOG_PERIOD
+    stamps = [float(t) for t in WAITING.findall(log)]
+    assert len(stamps) >= 2 and all(b - a >= WAITING_LOG_PERIOD - 0.01 for a, b in zip(stamps, stamps[1:])), stamps
     assert re.search(r"\[WARN\].*fail-safe engaged at t = [0-9.]+ s: no valid command on /tank/inlet_flow for 0.5 s", log)
     assert re.search(r"\[WARN\].*fail-safe released at t = [0-9.]+ s: valid command received, valve at 0.05", log)
     assert log.index("waiting for the first command") < log.index("fail-safe engaged") < log.index("fail-safe released")

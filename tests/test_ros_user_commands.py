@@ -22,7 +22,7 @@ from tank_plant.ros.names import DATA_QOS
 pytestmark = pytest.mark.ros
 
 NS = "/tank"
-REPEATS = 10
+REPEATS = 20
 
 
 def readme_commands() -> dict[str, list[str]]:

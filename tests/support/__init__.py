@@ -8,6 +8,7 @@
 * :mod:`support.stacks`: one tank's nodes as separate processes, or composed in one.
 * :mod:`support.fakes`: a plant and an estimator played by the test.
 * :mod:`support.runs`: the run script in lockstep; a command run from start to exit.
+* :mod:`support.bags`: bags read with ``mcap`` + ``mcap-ros2-support`` (as Foxglove reads them).
 * :mod:`support.netns`: simulated hosts (network namespaces on veth links), removed after use.
 * Runnable stand-ins, started by path (``python tests/support/echo.py ...``):
   ``echo.py`` (``ros2 topic echo``), ``topic_pub.py`` (``ros2 topic pub``), ``burst.py`` (a burst
