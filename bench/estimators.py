@@ -116,7 +116,7 @@ def replay_estimation(config: Configuration, result: ClosedLoopResult) -> dict[s
     scenario = config.scenario
     plant = PlantProcess(config.plant_params, scenario.initial_level,
                          ValveSettings(scenario.initial_flow, valve.command_timeout, valve.failsafe_flow),
-                         disturbance=scenario.disturbance_at, noise_std=scenario.noise_std, seed=scenario.seed)
+                         disturbance=scenario.total_disturbance, noise_std=scenario.noise_std, seed=scenario.seed)
     estimator = make_estimators(config.params, config.tuning, config.estimator, config.mhe)[NONLINEAR]
     pairing = SamplePairing(config.params, {NONLINEAR: estimator})
     times, levels, estimates = [], [], []

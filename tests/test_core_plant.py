@@ -1,6 +1,8 @@
 """Core: tank parameters, the plant ODE, the accurate simulator with its physical
 limits and the linearised design model (SPEC sections 1 and 2)."""
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -16,7 +18,7 @@ from tank_plant.model import (
     steady_state_flow,
     steady_state_level,
 )
-from tank_plant.simulator import IntegratorSettings, TankSimulator
+from tank_plant.simulator import DisturbanceProfile, IntegratorSettings, TankSimulator
 
 
 PARAMS = load_tank_parameters()
@@ -291,3 +293,29 @@ def test_bad_duration_and_noise_rejected(params):
         sim.step(0.05, math.nan)
     with pytest.raises(ValueError, match='noise_std'):
         TankSimulator(params, 0.4, noise_std=-0.1)
+
+
+def test_profile_plus_step_is_the_sum_and_knows_its_changes():
+    profile = DisturbanceProfile((4.0, 8.0), (0.01, -0.005))
+    total = profile.plus_step(0.002, 6.0)
+    for t in (0.0, 3.9, 4.0, 5.0, 6.0, 7.9, 8.0, 100.0):
+        assert total(t) == (0.002 if t >= 6.0 else 0.0) + profile(t), t
+    assert [total.next_change(t) for t in (0.0, 4.0, 5.0, 8.0)] == [4.0, 6.0, 6.0, math.inf]
+    assert DisturbanceProfile().plus_step(0.0, 0.0)(1.0) == 0.0
+
+
+def test_interior_samples_do_not_load_scipy():
+    """Away from the limits, CVODES (CasADi) integrates; scipy, 0.7 s to import, stays unloaded:
+    a plant node starts that much faster. At a limit, scipy's DOP853 with events takes over."""
+    code = ("import sys\n"
+            "from tank_plant.model import load_tank_parameters\n"
+            "from tank_plant.simulator import TankSimulator\n"
+            "p = load_tank_parameters()\n"
+            "sim = TankSimulator(p, 0.4)\n"
+            "for q in (0.1, 0.0, 0.05): sim.step(q, p.T_s)\n"
+            "print('scipy.integrate' in sys.modules)\n"
+            "empty = TankSimulator(p, 0.01)\n"
+            "empty.step(0.0, 10 * p.T_s)\n"
+            "print('scipy.integrate' in sys.modules, empty.h)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["False", "True", "0.0"], out

@@ -19,7 +19,7 @@ from tank_mpc.supervisor import ControllerSupervisor
 from tank_plant.model import TankParameters, load_tank_parameters
 from tank_plant.modes import MODES
 from tank_plant.params import package_config, read_parameter_files
-from tank_plant.simulator import DisturbanceProfile, TankSimulator
+from tank_plant.simulator import DisturbanceProfile, IntegratorSettings, TankSimulator
 
 LIBRARY = ('paper', 'bottom', 'mismatch', 'noise', 'disturbance')
 MISMATCH_FILE = str(package_config('tank_bringup_scripts', 'plant_mismatch.yaml'))
@@ -293,11 +293,15 @@ def test_bad_disturbance_profile_in_a_parameter_file(tmp_path, capsys):
 def test_simulator_follows_the_profile():
     params = load_tank_parameters()
     profile = DisturbanceProfile((4.0, 8.0), (0.01, -0.005))
-    a = TankSimulator(params, 0.4, disturbance=profile)
-    b = TankSimulator(params, 0.4, disturbance=lambda t: 0.0 if t < 4.0 else (0.01 if t < 8.0 else -0.005))
+    function = lambda t: 0.0 if t < 4.0 else (0.01 if t < 8.0 else -0.005)  # noqa: E731
+    rk = IntegratorSettings(method='DOP853')
+    a = TankSimulator(params, 0.4, disturbance=profile)  # CVODES between the profile's changes
+    b = TankSimulator(params, 0.4, disturbance=function)  # a plain function: DOP853 throughout
+    same_a, same_b = TankSimulator(params, 0.4, disturbance=profile, integrator=rk), TankSimulator(params, 0.4, disturbance=function, integrator=rk)
     q = 0.05
     for _ in range(6):
-        assert a.step(q, 2.0) == b.step(q, 2.0)
+        assert a.step(q, 2.0) == pytest.approx(b.step(q, 2.0), abs=1e-10)
+        assert same_a.step(q, 2.0) == same_b.step(q, 2.0)
     rest = TankSimulator(params, 0.4)
     rest.step(q, 12.0)
     assert a.h != rest.h

@@ -96,7 +96,7 @@ def run_closed_loop(
         raise ValueError(f"the plant's sample time must be the design model's ({params.T_s} s), got {plant_params.T_s}")
     valve = load_valve_settings() if valve is None else valve
     valve = ValveSettings(scenario.initial_flow, valve.command_timeout, valve.failsafe_flow)
-    plant = PlantProcess(plant_params, scenario.initial_level, valve, disturbance=scenario.disturbance_at,
+    plant = PlantProcess(plant_params, scenario.initial_level, valve, disturbance=scenario.total_disturbance,
                          noise_std=scenario.noise_std, seed=scenario.seed)
     pairing = SamplePairing(params, make_estimators(params, tuning, estimator, mhe))
     supervisor = ControllerSupervisor(params, settings, mode, nmpc_solver)

@@ -53,8 +53,13 @@ class Scenario:
         if self.noise_std < 0.0:
             raise ValueError(f"scenario.noise_std must be >= 0, got {self.noise_std}")
 
+    @property
+    def total_disturbance(self) -> DisturbanceProfile:
+        """d(t) [m^3/s]: ``disturbance`` from ``disturbance_start`` on, plus ``disturbance_profile``."""
+        return self.disturbance_profile.plus_step(self.disturbance, self.disturbance_start)
+
     def disturbance_at(self, t: float) -> float:
-        return (self.disturbance if t >= self.disturbance_start else 0.0) + self.disturbance_profile(t)
+        return self.total_disturbance(t)
 
     def plant_parameters_file(self) -> Path | None:
         """The file of ``plant_parameters``, or None for the design model's."""

@@ -103,7 +103,7 @@ class PlantNode(Node):
         except ValueError as exc:
             raise ValueError(f"parameters 'disturbance_profile.times' and 'disturbance_profile.values': {exc}") from None
         valve = ValveSettings.from_mapping(values, source="plant parameters")
-        self.process = PlantProcess(self.params, values["initial_level"], valve, disturbance=self._disturbance_at,
+        self.process = PlantProcess(self.params, values["initial_level"], valve, disturbance=self._total_disturbance(),
                                     noise_std=values["noise_std"], seed=values["seed"])
         self.stop_time = Time(seconds=values["stop_time"]) if values["stop_time"] > 0.0 else None
         self.step_timeout = values["lockstep.step_timeout"]
@@ -151,10 +151,10 @@ class PlantNode(Node):
             if p.name == "failsafe_flow" and not self.params.q_min <= p.value <= self.params.q_max:
                 return rejected(f"failsafe_flow must lie in [{self.params.q_min}, {self.params.q_max}] m^3/s")
         for p in parameters:
-            if p.name == "disturbance":
-                self._disturbance = (p.value, self._disturbance[1])
-            elif p.name == "disturbance_start":
-                self._disturbance = (self._disturbance[0], p.value)
+            if p.name in ("disturbance", "disturbance_start"):
+                d, start = self._disturbance
+                self._disturbance = (p.value, start) if p.name == "disturbance" else (d, p.value)
+                self.process.tank.set_disturbance(self._total_disturbance())
             elif p.name in ("command_timeout", "failsafe_flow"):
                 valve = self.process.valve
                 self.process.valve = ValveSettings(
@@ -168,9 +168,10 @@ class PlantNode(Node):
                     self._set_watchdog_period()
         return accepted()
 
-    def _disturbance_at(self, t: float) -> float:
+    def _total_disturbance(self) -> DisturbanceProfile:
+        """d(t): the ``disturbance`` step at ``disturbance_start`` plus the ``disturbance_profile``."""
         d, start = self._disturbance
-        return (d if t >= start else 0.0) + self._disturbance_profile(t)
+        return self._disturbance_profile.plus_step(d, start)
 
     # -- time ------------------------------------------------------------------------
     @property

@@ -1,8 +1,9 @@
 """Accurate simulator of the conical tank with its physical limits.
 
 The level follows the continuous ODE of :func:`tank_plant.model.level_rate`,
-integrated with an adaptive Runge-Kutta method (DOP853, rtol 1e-10 by default),
-never with the Euler formula of the design model. Physical limits:
+integrated with an adaptive method (by default SUNDIALS' CVODES through CasADi, from
+the same ``level_rate``, Adams, rtol 1e-12), never with the Euler formula of the design
+model. Physical limits:
 
 * empty tank (h = 0): no outflow; the level stays 0 while the net inflow
   q_in + d is not positive;
@@ -13,6 +14,12 @@ An optional unmeasured inlet-flow disturbance ``d(t)`` [m^3/s] (constant or a
 function of time, e.g. a piecewise-constant :class:`DisturbanceProfile`) adds to the inflow, and optional Gaussian measurement noise
 with standard deviation ``noise_std`` [m] (seeded) is added to the measured level,
 which a level sensor reports within its range [0, h_max].
+
+Under a constant inflow the level is monotone in time (a scalar autonomous ODE), so a
+stretch of constant q_in + d that starts and ends strictly inside (0, h_max) never met a
+limit: CVODES integrates it in one call. A stretch that reaches a limit, and any
+disturbance given as a plain function (no known instants where it changes), go to
+scipy's ``solve_ivp`` (DOP853 with terminal events at the limits), imported only then.
 """
 from __future__ import annotations
 
@@ -22,6 +29,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
+import casadi as ca
 
 from tank_plant.model import TankParameters, level_rate
 
@@ -59,18 +68,48 @@ class DisturbanceProfile:
         i = bisect.bisect_right(self.times, t)
         return self.values[i - 1] if i > 0 else 0.0
 
+    def plus_step(self, value: float, start: float) -> "DisturbanceProfile":
+        """d(t) = ``value`` for t >= ``start`` (0 before) plus this profile, as one profile."""
+        times = sorted(set(self.times) | {float(start)})
+        return DisturbanceProfile(tuple(times), tuple((value if t >= start else 0.0) + self(t) for t in times))
+
+    def next_change(self, t: float) -> float:
+        """The first instant after ``t`` at which d changes (inf: none)."""
+        i = bisect.bisect_right(self.times, t)
+        return self.times[i] if i < len(self.times) else math.inf
+
+
+#: Integration methods: CasADi's CVODES, or one of scipy's ``solve_ivp`` (for every stretch).
+CVODES = "cvodes"
+SCIPY_METHODS = ("DOP853", "Radau", "RK45", "BDF", "LSODA")
+
 
 @dataclass(frozen=True)
 class IntegratorSettings:
-    rtol: float = 1e-10
-    atol: float = 1e-12
-    method: str = "DOP853"
+    """Relative and absolute tolerance, and the method (:data:`CVODES` or a scipy method)."""
+
+    rtol: float = 1e-12
+    atol: float = 1e-14
+    method: str = CVODES
 
     def __post_init__(self) -> None:
         if not 0.0 < self.rtol <= 1e-8:
             raise ValueError(f"integrator rtol must lie in (0, 1e-8], got {self.rtol}")
         if not self.atol > 0.0:
             raise ValueError(f"integrator atol must be > 0, got {self.atol}")
+        if self.method not in (CVODES, *SCIPY_METHODS):
+            raise ValueError(f"integrator method must be one of {(CVODES, *SCIPY_METHODS)}, got {self.method!r}")
+
+
+def cvodes_integrator(params: TankParameters, settings: IntegratorSettings) -> ca.Function:
+    """h(tau = 1) of dh/dtau = dt*level_rate(h, q, params) from h(0) = x0, with p = [q, dt]:
+    the level after ``dt`` seconds at the constant inflow q [m^3/s]. Adams (the tank is not
+    stiff): at the default tolerances within 1e-11 m of a Radau integration at rtol 1e-13,
+    in about 0.3 ms a sample (DOP853 in scipy: 1.3 ms)."""
+    h, q, dt = ca.SX.sym("h"), ca.SX.sym("q"), ca.SX.sym("dt")
+    return ca.integrator("tank", "cvodes", {"x": h, "p": ca.vertcat(q, dt), "ode": dt * level_rate(h, q, params)},
+                         0.0, 1.0, {"reltol": settings.rtol, "abstol": settings.atol, "linear_multistep_method": "adams",
+                                    "show_eval_warnings": False})
 
 
 class TankSimulator:
@@ -94,13 +133,9 @@ class TankSimulator:
             raise ValueError(f"initial level must lie in [0, h_max] = [0, {params.h_max}] m, got {h0}")
         if not math.isfinite(noise_std) or noise_std < 0.0:
             raise ValueError(f"noise_std must be a finite number >= 0, got {noise_std}")
-        # scipy's integrators load with the first simulator, not with this module: the
-        # scripts and nodes that only read scenarios and disturbance profiles start faster.
-        from scipy.integrate import solve_ivp
-
-        self._solve_ivp = solve_ivp
         self.params = params
         self.integrator = integrator
+        self._cvodes = cvodes_integrator(params, integrator) if integrator.method == CVODES else None
         self.noise_std = float(noise_std)
         self._rng = np.random.default_rng(seed)
         self._disturbance = disturbance
@@ -110,6 +145,16 @@ class TankSimulator:
 
     def disturbance(self, t: float) -> float:
         return float(self._disturbance(t)) if callable(self._disturbance) else float(self._disturbance)
+
+    def set_disturbance(self, disturbance: Disturbance) -> None:
+        """From now on, the inflow disturbance is ``disturbance`` [m^3/s] (float or d(t))."""
+        self._disturbance = disturbance
+
+    def _constant_until(self, t: float) -> float | None:
+        """Until when d is constant from ``t`` on (inf: for ever); None: unknown (a plain function)."""
+        if isinstance(self._disturbance, DisturbanceProfile):
+            return self._disturbance.next_change(t)
+        return None if callable(self._disturbance) else math.inf
 
     def measure(self) -> float:
         """Measured level y = h + v [m], within the sensor range [0, h_max]."""
@@ -144,7 +189,26 @@ class TankSimulator:
         return self.h
 
     def _integrate(self, q_in: float, t: float, t_end: float) -> float:
+        """Integrate from ``t`` towards ``t_end``; return the time reached (a limit, a change of
+        the disturbance, or ``t_end``)."""
+        until = self._constant_until(t)
+        if self._cvodes is not None and until is not None and 0.0 < self.h < self.params.h_max:
+            t_next = min(until, t_end)
+            try:
+                h = float(self._cvodes(x0=self.h, p=[q_in + self.disturbance(t), t_next - t])["xf"])
+            except RuntimeError:  # CVODES failed: the adaptive Runge-Kutta below decides
+                h = math.nan
+            if 0.0 < h < self.params.h_max:  # monotone, so no limit was met on the way
+                self.h = h
+                return t_next
+            t_end = t_next
+        return self._integrate_with_events(q_in, t, t_end)
+
+    def _integrate_with_events(self, q_in: float, t: float, t_end: float) -> float:
+        from scipy.integrate import solve_ivp  # only here: scipy takes about 0.7 s to import
+
         p = self.params
+        method = "DOP853" if self.integrator.method == CVODES else self.integrator.method
 
         def rhs(s: float, y: np.ndarray) -> list[float]:
             h = min(max(y[0], 0.0), p.h_max)
@@ -158,8 +222,8 @@ class TankSimulator:
 
         empty.terminal, empty.direction = True, -1
         full.terminal, full.direction = True, 1
-        sol = self._solve_ivp(
-            rhs, (t, t_end), [self.h], method=self.integrator.method,
+        sol = solve_ivp(
+            rhs, (t, t_end), [self.h], method=method,
             rtol=self.integrator.rtol, atol=self.integrator.atol, events=(empty, full),
         )
         if sol.status < 0:
