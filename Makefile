@@ -29,7 +29,10 @@ $(STAMP): requirements.txt constraints.txt $(SETUP_PYS)
 	$(PIP) install --no-deps --no-build-isolation --config-settings editable_mode=compat $(addprefix -e ./,$(PACKAGES))
 	touch $@
 
+# The packages' byte code, written once: with PYTHONDONTWRITEBYTECODE set (as in CI), every node
+# process would otherwise compile them again at each start.
 setup: $(STAMP)
+	@$(PY) -m compileall -q $(foreach p,$(PACKAGES),$(p)/$(p)) tests
 
 run: setup
 	$(PY) -m tank_bringup_scripts.main_job $(ARGS)

@@ -248,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
     from tank_bringup_scripts.monitor import Monitor, StopRequested  # rclpy only from here on
 
     stack = Stack(workdir, env)
-    monitor = Monitor(args.namespace, quiet=args.quiet)
+    monitor = None  # created once the children start: its rclpy start-up overlaps theirs
     stop = {"signal": None}
 
     def on_signal(signum, _frame):
@@ -268,6 +268,7 @@ def main(argv: list[str] | None = None) -> int:
         stack.start("estimator", "tank_estimator.estimator_node", common + params("estimator"))
         stack.start("controller", "tank_mpc.controller_node", common + params("controller"))
         plant = stack.start("plant", "tank_plant.plant_node", common + params("plant"))
+        monitor = Monitor(args.namespace, quiet=args.quiet)
 
         def check() -> None:
             if stop["signal"] is not None:
@@ -294,8 +295,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"run failed: {exc}", file=sys.stderr, flush=True)
         code = 1
     finally:
-        stack.stop_all(monitor.spin)
-        monitor.close()
+        if monitor is None:
+            stack.stop_all()
+        else:
+            stack.stop_all(monitor.spin)
+            monitor.close()
         for s, handler in previous.items():
             signal.signal(s, handler)
     unclean = [c for c in stack.children if c.process.returncode not in (0, -signal.SIGINT, 130)]
