@@ -73,3 +73,18 @@ def test_bad_arguments_exit_with_usage_error(tmp_path, argv, capsys):
     assert info.value.code == 2
     assert 'error' in capsys.readouterr().err
     assert not (tmp_path / 'x.csv').exists()
+
+
+def test_executor_option_outside_ros_args():
+    """``--executor single|events`` before ``--ros-args`` picks the process's executor (the run
+    script's lockstep gives ``events``); default the SingleThreadedExecutor; a bad name exits 2."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    from tank_plant.ros.runner import EXECUTORS, executor_option
+
+    assert executor_option(["controller", "--executor", "events", "--ros-args", "-r", "__ns:=/t"]) is EXECUTORS["events"]
+    assert executor_option(["controller", "--ros-args", "-p", "executor:=events"]) is SingleThreadedExecutor
+    assert executor_option(["controller"]) is SingleThreadedExecutor
+    with pytest.raises(SystemExit) as exc:
+        executor_option(["controller", "--executor", "fastest"])
+    assert exc.value.code == 2

@@ -167,13 +167,9 @@ def node_factories(tanks: Iterable[int], kinds: Sequence[str], mode: str, parame
 
 def executor_class(name: str):
     """The executor class of ``--executor`` NAME (events: rclpy's EventsExecutor)."""
-    if name == "events":
-        from tank_plant.ros.runner import events_executor
+    from tank_plant.ros.runner import EXECUTORS
 
-        return events_executor
-    from rclpy.executors import SingleThreadedExecutor
-
-    return SingleThreadedExecutor
+    return EXECUTORS[name]
 
 
 def run_worker(args: argparse.Namespace) -> int:

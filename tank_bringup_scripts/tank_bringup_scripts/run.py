@@ -47,6 +47,11 @@ DISCOVERY_PROFILE_VARIABLE = "FASTRTPS_DEFAULT_PROFILES_FILE"
 #: Lockstep: wall seconds the plant waits for a sample's command and the controller for a
 #: sample's estimate before going on without it.
 LOCKSTEP_PATIENCE = 10.0
+#: Lockstep: the executor of the plant, the estimator and the controller. The loop passes one
+#: message at a time from node to node, nothing comes in from outside at a rate, and no wall-clock
+#: deadline is at stake, so the faster EventsExecutor (tank_plant.ros.runner.events_executor)
+#: serves it; on wall time the nodes keep the SingleThreadedExecutor.
+LOCKSTEP_EXECUTOR = "events"
 #: Topics each node publishes: the recorder waits for them before the plant starts.
 NODE_TOPICS = {
     "reference_publisher": [],
@@ -86,8 +91,10 @@ class Stack:
         self.logdir, self.env = logdir, env
         self.children: list[Child] = []
 
-    def start(self, name: str, module: str, ros_args: list[str], watch_stdout: bool = False) -> Child:
-        return self.spawn(name, [sys.executable, "-m", module, "--ros-args", *ros_args], watch_stdout)
+    def start(self, name: str, module: str, ros_args: list[str], watch_stdout: bool = False,
+              options: list[str] = ()) -> Child:
+        """``python -m module [options] --ros-args ros_args`` as child ``name``."""
+        return self.spawn(name, [sys.executable, "-m", module, *options, "--ros-args", *ros_args], watch_stdout)
 
     def spawn(self, name: str, argv: list[str], watch_stdout: bool = False) -> Child:
         """``argv`` as child ``name``: output to logdir/<name>.log, stdout lines also kept with ``watch_stdout``."""
@@ -265,9 +272,10 @@ def main(argv: list[str] | None = None) -> int:
                                    watch_stdout=True)
         stack.start("reference_publisher", "tank_bringup_scripts.reference_publisher",
                     common + params("reference_publisher"))
-        stack.start("estimator", "tank_estimator.estimator_node", common + params("estimator"))
-        stack.start("controller", "tank_mpc.controller_node", common + params("controller"))
-        plant = stack.start("plant", "tank_plant.plant_node", common + params("plant"))
+        loop = ["--executor", LOCKSTEP_EXECUTOR] if args.clock == "lockstep" else []
+        stack.start("estimator", "tank_estimator.estimator_node", common + params("estimator"), options=loop)
+        stack.start("controller", "tank_mpc.controller_node", common + params("controller"), options=loop)
+        plant = stack.start("plant", "tank_plant.plant_node", common + params("plant"), options=loop)
         monitor = Monitor(args.namespace, quiet=args.quiet)
 
         def check() -> None:

@@ -1,6 +1,7 @@
 """Running nodes: one or several composed in one executor, until a signal or shutdown."""
 from __future__ import annotations
 
+import argparse
 import signal
 import sys
 import time
@@ -12,6 +13,7 @@ from rclpy.duration import Duration
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
+from rclpy.utilities import remove_ros_args
 
 
 #: On a signal, how long all publishers together wait for their acknowledgements [s].
@@ -39,22 +41,38 @@ def _drain(executor: Executor, handled: Callable[[], int]) -> None:
 
 
 def events_executor(**kwargs: Any) -> Executor:
-    """rclpy's EventsExecutor (``kwargs``: its own, e.g. ``context``), for the fleet: it
-    dispatches callbacks from C++, where the SingleThreadedExecutor rebuilds its wait set in
-    Python at every turn (in lockstep 5-6.5 ms a sample through the graph against 6-10 ms).
-    But it takes events first come, first served, so a flood on one subscription delays
-    everything queued behind it: under 15 000 setpoints a second the controller missed its
-    flows, and with the plant and the estimator in it a burst of 10 000 levels in a second
-    led to two published flows 0.02 m^3/s apart (1 of 6 runs). The SingleThreadedExecutor
-    takes one message of each ready entity per turn, so the nodes run in it by default."""
+    """rclpy's EventsExecutor (``kwargs``: its own, e.g. ``context``), for the fleet and for
+    the run script's lockstep: it dispatches callbacks from C++, where the
+    SingleThreadedExecutor rebuilds its wait set in Python at every turn (in lockstep about
+    4 ms a sample through the graph against 7-9 ms). But it takes events first come, first
+    served, so a flood on one subscription delays everything queued behind it: under 15 000
+    setpoints a second the controller missed its flows, and with the plant and the estimator
+    in it a burst of 10 000 levels in a second led to two published flows 0.02 m^3/s apart
+    (1 of 6 runs). The SingleThreadedExecutor takes one message of each ready entity per
+    turn, so the nodes run in it by default, wherever wall-clock deadlines meet input from
+    outside."""
     from rclpy.experimental.events_executor import EventsExecutor
 
     return EventsExecutor(**kwargs)
 
 
+#: The executors a node process can spin in, by the name of its ``--executor`` option.
+EXECUTORS: dict[str, Callable[..., Executor]] = {"single": SingleThreadedExecutor, "events": events_executor}
+
+
+def executor_option(args: list[str] | None) -> Callable[..., Executor]:
+    """The executor named by ``--executor single|events`` among the process's arguments
+    outside ``--ros-args`` (``args``, default sys.argv), e.g. ``ros2 run tank_mpc controller
+    --executor events --ros-args ...``; without it, the SingleThreadedExecutor."""
+    parser = argparse.ArgumentParser(add_help=False)
+    parser.add_argument("--executor", choices=EXECUTORS, default="single")
+    own, _ = parser.parse_known_args(remove_ros_args(sys.argv if args is None else args)[1:])
+    return EXECUTORS[own.executor]
+
+
 def run_node(factory: Callable[[], Node], args: list[str] | None = None,
              drain: Callable[[Node], int] | None = None,
-             executor_class: Callable[[], Executor] = SingleThreadedExecutor) -> int:
+             executor_class: Callable[[], Executor] | None = None) -> int:
     """Create the node and spin it until Ctrl-C, SIGTERM or shutdown (see :func:`run_nodes`)."""
     return run_nodes([factory], args, drain, executor_class)
 
@@ -67,9 +85,10 @@ DRAIN_LIMIT = 3.0
 
 def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = None,
               drain: Callable[[Node], int] | None = None,
-              executor_class: Callable[[], Executor] = SingleThreadedExecutor) -> int:
-    """Create the nodes, compose them in one executor (``executor_class()``), spin until
-    Ctrl-C, SIGTERM or shutdown.
+              executor_class: Callable[[], Executor] | None = None) -> int:
+    """Create the nodes, compose them in one executor (``executor_class()``, default: the
+    process's ``--executor`` option, see :func:`executor_option`), spin until Ctrl-C,
+    SIGTERM or shutdown.
 
     Spins with a short timeout so that a signal always ends the loop, after the callback
     in progress (a signal is never raised inside a callback, where rclpy's EventsExecutor
@@ -80,6 +99,7 @@ def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = 
     are handled, until the count stops growing. A node that cannot start (a bad parameter
     file, a missing security enclave) prints why and the function returns 2."""
     factories = list(factories)
+    executor_class = executor_option(args) if executor_class is None else executor_class
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:  # noqa: BLE001 - e.g. an unreadable --params-file
