@@ -180,7 +180,7 @@ def test_a_failed_solve_falls_back_to_the_ekf(params, tuning):
 def closed_loop(estimator, scenario, params, settings):
     """NMPC with ``estimator`` on ``scenario``: true levels, estimates, estimation times [s]."""
     controller = NMPC(params, settings)
-    plant = TankSimulator(params, scenario.initial_level, disturbance=scenario.disturbance_at,
+    plant = TankSimulator(params, scenario.initial_level, disturbance=scenario.total_disturbance,
                           noise_std=scenario.noise_std, seed=scenario.seed)
     n = scenario.samples(params)
     level, estimate, times = np.empty(n), np.empty(n), np.empty(n)

@@ -28,9 +28,8 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-import numpy as np
-
 import casadi as ca
+import numpy as np
 
 from tank_plant.model import TankParameters, level_rate
 
