@@ -16,6 +16,7 @@ from rclpy.expand_topic_name import expand_topic_name
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
+from support.bags import PER_SAMPLE
 from support.limits import T_S
 from support.runs import NS, TYPES
 from tank_bringup_scripts.closed_loop import ClosedLoopResult
@@ -30,9 +31,6 @@ DURATION = paper_scenario().duration  # [s]
 SAMPLES = round(DURATION / T_S)
 T_S_NS = round(T_S * 1e9)
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
-#: Published once per sample in lockstep: plant (3), estimator (3), controller (2), /clock.
-PER_SAMPLE = ("level", "true_level", "applied_inlet_flow", "state_estimate", "level_estimate",
-              "disturbance_estimate", "inlet_flow", "predicted_level")
 
 
 @pytest.fixture(scope="module")
