@@ -5,6 +5,10 @@ The test plays the plant (:class:`FakePlant`, the plant node's own process model
 time with a short sample time (T_s = 0.2 s; ``stale_after`` = ``estimate_timeout`` = 0.8 s,
 four samples), so it can send what a plant never sends: NaN, +-inf, negative levels,
 levels above h_max, a burst of 10 000 messages in 1 s, or nothing at all.
+
+The seven bad-data cases run at the same time, each in its own ROS domain (one rig each,
+started together, their plants started together once every rig is connected): the cases
+only watch their own rig, so each test judges its case's records.
 """
 from __future__ import annotations
 
@@ -20,7 +24,7 @@ from std_msgs.msg import Float64
 from support.fakes import FakePlant
 from support.limits import DQ_MAX, ERROR, H_MAX, OK, TOL, assert_flows_safe, steady_flow
 from support.probe import Probe
-from support.processes import SUPPORT, NodeProcess, start_node, stop_all, wait_for
+from support.processes import SUPPORT, NodeProcess, ros_environment, start_node, stop_all, wait_for
 from tank_plant.ros.names import LATCHED_QOS
 
 pytestmark = pytest.mark.ros
@@ -35,28 +39,44 @@ class Rig:
     """Estimator + controller processes, the test's probe and its fake plant."""
 
     def __init__(self, env, logdir, measure=None, silent=None) -> None:
+        """Start the processes and the probe; :meth:`connect` waits for them, then
+        ``plant.start()`` starts the samples."""
         timing = {"sample_time": T_S}
-        self.estimator = start_node("estimator", env, logdir, {**timing, "stale_after": STALE, "input_wait": 0.08})
-        self.controller = start_node("controller", env, logdir,
-                                     {**timing, "estimate_timeout": STALE, "estimate_wait": 0.08})
-        self.probe = Probe(env)
-        self.probe.subscribe("/diagnostics", DiagnosticArray)
-        self.probe.subscribe("/tank/state_estimate", JointState)
-        self.plant = FakePlant(self.probe, T_S, measure=measure, silent=silent)
-        setpoint = self.probe.publisher("/tank/setpoint", Float64, LATCHED_QOS)
-        setpoint.publish(Float64(data=SETPOINT))
+        logdir.mkdir(parents=True, exist_ok=True)
+        self.estimator = self.controller = self.probe = None
+        try:
+            self.estimator = start_node("estimator", env, logdir, {**timing, "stale_after": STALE, "input_wait": 0.08})
+            self.controller = start_node("controller", env, logdir,
+                                         {**timing, "estimate_timeout": STALE, "estimate_wait": 0.08})
+            self.probe = Probe(env)
+            self.probe.subscribe("/diagnostics", DiagnosticArray)
+            self.probe.subscribe("/tank/state_estimate", JointState)
+            self.plant = FakePlant(self.probe, T_S, measure=measure, silent=silent)
+            self.setpoint = self.probe.publisher("/tank/setpoint", Float64, LATCHED_QOS)
+            self.setpoint.publish(Float64(data=SETPOINT))
+        except BaseException:
+            self.close()
+            raise
+
+    def connect(self) -> None:
         wait_for(lambda: self.plant.connected() and self.probe.subscriptions["/tank/inlet_flow"].get_publisher_count() > 0,
                  60, "the estimator and the controller to connect")
         wait_for(lambda: any(s.get("reference_source") == "setpoint" for s in self.probe.statuses("/tank/controller")),
                  30, "the controller to take the setpoint")
-        self.plant.start()
+
+    def processes(self) -> list[NodeProcess]:
+        return [p for p in (self.controller, self.estimator) if p is not None]
+
+    def close_probe(self) -> None:
+        if self.probe is not None:
+            self.plant.stop()
+            self.probe.close()
 
     def close(self) -> None:
         try:
-            self.plant.stop()
-            self.probe.close()
+            self.close_probe()
         finally:
-            stop_all([self.controller, self.estimator])
+            stop_all(self.processes())
 
     def controller_samples(self, since=0.0):
         return [s for s in self.probe.statuses("/tank/controller", since) if "t_s" in s]
@@ -80,6 +100,8 @@ def rig_factory(ros_env, tmp_path):
 
     def make(**kw) -> Rig:
         rigs.append(Rig(ros_env, tmp_path, **kw))
+        rigs[-1].connect()
+        rigs[-1].plant.start()
         return rigs[-1]
 
     yield make
@@ -91,27 +113,54 @@ BAD_VALUES = {"nan": math.nan, "+inf": math.inf, "-inf": -math.inf, "negative": 
 CASES = [*BAD_VALUES, "no_level", "silent"]
 
 
+def _in_window(k: int) -> bool:
+    return WARMUP <= k < WARMUP + WINDOW
+
+
+def _case_plant(case: str) -> dict:
+    """What the fake plant of ``case`` sends: ``measure`` and ``silent`` of :class:`FakePlant`."""
+    if case == "silent":
+        return {"silent": _in_window}
+    bad = BAD_VALUES.get(case)
+    return {"measure": lambda k, h: ([] if bad is None else [bad]) if _in_window(k) else [h]}
+
+
+@pytest.fixture(scope="module")
+def case_rigs(tmp_path_factory):
+    """Every case's rig, run to its end at the same time: {case: rig}."""
+    logdir = tmp_path_factory.mktemp("measurements")
+    rigs: dict[str, Rig] = {}
+    try:
+        for case in CASES:
+            rigs[case] = Rig(ros_environment(), logdir / case, **_case_plant(case))
+        for rig in rigs.values():
+            rig.connect()
+        for rig in rigs.values():
+            rig.plant.start()
+        wait_for(lambda: all(r.plant.k >= WARMUP + WINDOW + AFTER for r in rigs.values()), 60, "the samples of the cases")
+        for rig in rigs.values():
+            rig.plant.stop()
+        wait_for(lambda: all(any(float(s["measurements"]) >= WARMUP + AFTER - 2 for s in r.estimator_status())
+                             for r in rigs.values()), 5, "the estimators' diagnostics after the cases")
+        yield rigs
+    finally:  # the probes in the reverse order of their start (each restores the environment it found)
+        try:
+            for rig in reversed(list(rigs.values())):
+                rig.close_probe()
+        finally:
+            stop_all([p for rig in rigs.values() for p in rig.processes()])
+
+
 @pytest.mark.parametrize("case", CASES)
-def test_bad_or_missing_measurements(rig_factory, case):
+def test_bad_or_missing_measurements(case_rigs, case):
     """NaN, +-inf, negative, above h_max, or no level (valve still reporting its flow), or a
     silent plant, for WINDOW samples (2 s > stale_after): impossible values rejected and
     counted, the last good estimate kept (nothing published), stale -> the controller goes
     ERROR and moves its input at the rate limit to the flow that holds the reference, then
     both recover by themselves."""
     bad = BAD_VALUES.get(case)
-    in_window = lambda k: WARMUP <= k < WARMUP + WINDOW  # noqa: E731
-
-    def measure(k, h):
-        if in_window(k):
-            return [] if case == "no_level" else [bad]
-        return [h]
-
-    rig = rig_factory(measure=measure, silent=(lambda k: in_window(k)) if case == "silent" else None)
+    rig = case_rigs[case]
     plant = rig.plant
-    wait_for(lambda: plant.k >= WARMUP + WINDOW + AFTER, 60, "the samples of the test")
-    plant.stop()
-    wait_for(lambda: any(float(s["measurements"]) >= WARMUP + AFTER - 2 for s in rig.estimator_status()), 5,
-             "the estimator's diagnostics after the test")
     rig.assert_running_and_safe()
 
     t_bad, t_good = plant.sample_walls[WARMUP], plant.sample_walls[WARMUP + WINDOW]
