@@ -1,4 +1,4 @@
-"""The plant's non-lockstep clock modes: real time (one command per 2 s of wall time) and
+"""The plant's non-lockstep clock modes: real time (one command per sample of wall time) and
 the run script with ``--clock accelerated``."""
 from __future__ import annotations
 
@@ -12,47 +12,41 @@ from support.bags import PER_SAMPLE, PLANT_PER_SAMPLE, read_mcap
 from support.limits import DQ_MAX, MPC, Q_MAX, Q_MIN, T_S, TOL
 from support.processes import Echo, stop_all, wait_for
 from support.runs import run_to_end
-from support.stacks import start_stack
+from support.stacks import start_composed
 from tank_bringup_scripts.closed_loop import ClosedLoopResult
 from tank_bringup_scripts.scenario import paper_scenario
 
 pytestmark = pytest.mark.ros
 
-WINDOW = 10 * T_S  # wall seconds: 10 samples
+REALTIME_T_S = 0.5  # the real-time test's sample time [s], shorter than tank.yaml's
+WINDOW = 10 * REALTIME_T_S  # wall seconds: 10 samples
 
 
 def test_realtime_one_command_per_sample(ros_env, tmp_path, stop_at_teardown):
-    """Plant clock_mode realtime, the other nodes on wall time: 10 +- 1 commands in 10 samples' time."""
+    """Plant clock_mode realtime, the other nodes on wall time (one tank composed in one
+    process, T_s = 0.5 s for every node): 10 +- 1 commands in 10 samples' time, each gap
+    within T_s/4 of T_s."""
     echo = Echo(["/tank/inlet_flow:std_msgs/msg/Float64", "/tank/state_estimate:sensor_msgs/msg/JointState"],
                 ros_env, tmp_path / "echo.log")
     stop_at_teardown.append(echo)
     wait_for(echo.ready, 30, "the echo")
-
-    def connected(processes):
-        def ready():
-            for p in processes:
-                assert p.alive(), p.output()[-3000:]
-            return echo.matched("/tank/inlet_flow") and echo.matched("/tank/state_estimate")
-        wait_for(ready, 60, "the controller and the estimator")
-
-    stack = []
+    stack = start_composed(ros_env, tmp_path, clock_mode="realtime", common={"sample_time": REALTIME_T_S})
     try:
-        stack = start_stack(ros_env, tmp_path, clock_mode="realtime", before_plant=connected)
-        wait_for(lambda: echo.messages("/tank/inlet_flow"), 30, "the first command")
+        wait_for(lambda: echo.messages("/tank/inlet_flow") or not stack.alive(), 60, "the first command")
+        assert stack.alive(), stack.output()[-3000:]
         t0 = echo.messages("/tank/inlet_flow")[0]["wall"]
         # a window from 1 s after the first command: no sample falls near its ends
         wait_for(lambda: time.time() > t0 + 1.0 + WINDOW + 0.5, WINDOW + 10, "the end of the window")
-        for p in stack:
-            assert p.alive(), p.output()[-3000:]
+        assert stack.alive(), stack.output()[-3000:]
     finally:
         echo.stop()
-        stop_all(stack)
+        stop_all([stack])
     walls = [r["wall"] for r in echo.messages("/tank/inlet_flow")]
     count = sum(1 for w in walls if t0 + 1.0 <= w < t0 + 1.0 + WINDOW)
     gaps = np.diff(walls)
     print(f"realtime: {count} inlet_flow messages in {WINDOW:.0f} s of wall time; gaps {np.round(gaps, 3).tolist()}")
     assert 9 <= count <= 11
-    assert np.all(np.abs(gaps - T_S) < 0.5), gaps
+    assert np.all(np.abs(gaps - REALTIME_T_S) < REALTIME_T_S / 4), gaps
     flows = [r["data"]["data"] for r in echo.messages("/tank/inlet_flow")]
     assert all(Q_MIN <= u <= Q_MAX for u in flows)
 

@@ -50,16 +50,19 @@ def start_stack(env: dict[str, str], logdir: Path, namespace: str = "/tank", clo
 
 def start_composed(env: dict[str, str], logdir: Path, namespace: str = "/tank", clock_mode: str = "accelerated",
                    rate: float = 10.0, clock_step: float = 0.1, plant: dict | None = None,
-                   reference: dict | None = None, controller: dict | None = None) -> NodeProcess:
+                   reference: dict | None = None, controller: dict | None = None,
+                   common: dict | None = None) -> NodeProcess:
     """One tank's four nodes composed in one process and one executor, as
     ``python -m tank_bringup_scripts.composed --ros-args -r __ns:=NS --params-file FILE`` runs
     them (the same node classes as the separate executables), with the parameters of
-    :func:`start_stack` in FILE. A lockstep or accelerated plant starts once the controller and
-    the estimator are connected (``lockstep.autostart``)."""
+    :func:`start_stack` in FILE, and ``common`` for every node (e.g. ``sample_time``). A
+    lockstep or accelerated plant starts once the controller and the estimator are connected
+    (``lockstep.autostart``)."""
     plant_params = {"clock_mode": clock_mode, **(plant or {})}
     if clock_mode == "accelerated":
         plant_params = {"real_time_factor": rate, "clock_step": clock_step, **plant_params}
-    nodes = {"/**": {"use_sim_time": clock_mode != "realtime"}, "/**/plant": {"use_sim_time": False, **plant_params},
+    nodes = {"/**": {"use_sim_time": clock_mode != "realtime", **(common or {})},
+             "/**/plant": {"use_sim_time": False, **plant_params},
              "/**/controller": controller or {}, "/**/reference_publisher": reference or {}}
     name = f"{namespace.strip('/').replace('/', '_')}_composed"
     params_file = logdir / f"{name}.yaml"
