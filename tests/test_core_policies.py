@@ -21,6 +21,7 @@ from tank_mpc.schedule import WallSampleSchedule
 from tank_mpc.supervisor import ERROR, OK, WARN, ControllerSupervisor
 from tank_plant.estimate import StateEstimate
 from tank_plant.process import PlantProcess
+from tank_plant.ros.graph import FirstDelivery
 
 TUNING = load_estimator_tuning()
 N = MPC.N
@@ -503,3 +504,26 @@ def test_non_finite_commands_are_ignored_and_change_nothing(bad):
     assert p.sample(T_S).applied_flow == pytest.approx((steady_flow(H0) + 0.06) / 2, rel=1e-12)
     p.advance_to(1.0 + VALVE.command_timeout)  # an ignored command does not postpone the fail-safe
     assert p.failsafe_active
+
+
+# -- FirstDelivery: one reference topic on two subscriptions -------------------------------------
+
+def _info(stamp: int, sequence: int) -> dict:
+    return {"source_timestamp": stamp, "publication_sequence_number": sequence}
+
+
+def test_first_delivery_takes_each_message_once():
+    once = FirstDelivery()
+    assert [once.first(_info(100, 1)), once.first(_info(100, 1)), once.first(_info(200, 2)),
+            once.first(_info(200, 2))] == [True, False, True, False]
+
+
+def test_first_delivery_never_takes_a_message_published_before_the_newest_taken():
+    """A depth-1 latched writer replaced message 1 by message 2 before the volatile reader got
+    it: that reader delivers 2 first, the latched reader then 1 and 2. Only 2 is taken, so the
+    later reference stays in force (as measured in the references test: 1 arrived 52 ms after 2)."""
+    once = FirstDelivery()
+    assert once.first(_info(200, 2)) is True
+    assert once.first(_info(100, 1)) is False
+    assert once.first(_info(200, 2)) is False
+    assert once.first(_info(300, 1)) is True  # another publisher's newer message

@@ -18,7 +18,7 @@ from trajectory_msgs.msg import JointTrajectory
 from support.fakes import FakeEstimator
 from support.limits import MPC, TANK, assert_flows_safe
 from support.probe import Probe
-from support.processes import start_node, stop_all, wait_for
+from support.processes import ros_environment, start_node, stop_all, wait_for
 from tank_plant.ros.names import LATCHED_QOS
 
 pytestmark = pytest.mark.ros
@@ -116,16 +116,21 @@ class NodeRig:
             stop_all([self.process])
 
 
-@pytest.fixture
-def node_rig(request, ros_env, tmp_path):
-    rigs = []
+@pytest.fixture(scope="module")
+def node_rig(tmp_path_factory):
+    """The running node ``name``, one per name for the module's tests (a rejected parameter
+    changes nothing, so each test sees the node as it was; the valid value each test sets at
+    its end is then part of its "before")."""
+    rigs: dict[str, NodeRig] = {}
+    env, logdir = ros_environment(), tmp_path_factory.mktemp("parameters")
 
-    def make(name):
-        rigs.append(NodeRig(name, ros_env, tmp_path))
-        return rigs[-1]
+    def get(name):
+        if name not in rigs:
+            rigs[name] = NodeRig(name, env, logdir)
+        return rigs[name]
 
-    yield make
-    for r in rigs:
+    yield get
+    for r in rigs.values():
         r.close()
 
 

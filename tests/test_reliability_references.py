@@ -5,6 +5,8 @@ status on /diagnostics and a log line); a rejected one leaves the previous refer
 force; the controller keeps solving once a sample with bounded inputs.
 
 The controller gets its state estimates from the test (:class:`FakeEstimator`, T_s = 0.2 s).
+One controller serves the module's tests (it only ever receives references): each test starts
+from the good setpoint in force for three samples.
 """
 from __future__ import annotations
 
@@ -19,7 +21,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from support.fakes import FakeEstimator
 from support.limits import MPC, WARN, assert_flows_safe
 from support.probe import Probe
-from support.processes import start_node, stop_all, wait_for
+from support.processes import ros_environment, start_node, stop_all, wait_for
 from tank_plant.ros.names import LATCHED_QOS
 
 pytestmark = pytest.mark.ros
@@ -49,6 +51,10 @@ class ControllerRig:
         wait_for(lambda: self.estimator.connected() and self.setpoint.get_subscription_count() > 0
                  and self.trajectory.get_subscription_count() > 0, 60, "the controller to connect")
         self.estimator.start()
+        self.reset()
+
+    def reset(self) -> None:
+        """The good setpoint in force (for three samples)."""
         self.setpoint.publish(Float64(data=GOOD))
         self.wait_reference(GOOD)
 
@@ -93,11 +99,17 @@ class ControllerRig:
             stop_all([self.controller])
 
 
-@pytest.fixture
-def rig(ros_env, tmp_path):
-    r = ControllerRig(ros_env, tmp_path)
+@pytest.fixture(scope="module")
+def controller_rig(tmp_path_factory):
+    r = ControllerRig(ros_environment(), tmp_path_factory.mktemp("references"))
     yield r
     r.close()
+
+
+@pytest.fixture
+def rig(controller_rig):
+    controller_rig.reset()
+    return controller_rig
 
 
 def test_non_finite_setpoint_rejected(rig):

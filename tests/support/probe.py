@@ -50,6 +50,7 @@ class Probe:
         self.inbox: dict[str, list[Received]] = {}
         self.callbacks: dict[str, list[Callable[[Any], None]]] = {}
         self.subscriptions: dict[str, Any] = {}
+        self._clients: dict[tuple[type, str], Any] = {}
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
 
@@ -134,16 +135,17 @@ class Probe:
 
     # -- services -------------------------------------------------------------------------
     def call(self, srv_type: type, name: str, request: Any, timeout: float = 10.0):
-        """Call service ``name`` once it is there; the response."""
-        client = self.node.create_client(srv_type, name)
-        try:
-            if not client.wait_for_service(timeout_sec=timeout):
-                raise AssertionError(f"service {name} not available within {timeout} s")
-            future = client.call_async(request)
-            wait_for(future.done, timeout, f"the reply of {name}")
-            return future.result()
-        finally:
-            self.node.destroy_client(client)
+        """Call service ``name`` once it is there; the response. The client is made once per
+        service and kept (a new client would discover the service again at every call)."""
+        with self.lock:
+            client = self._clients.get((srv_type, name))
+            if client is None:
+                client = self._clients[(srv_type, name)] = self.node.create_client(srv_type, name)
+        if not client.wait_for_service(timeout_sec=timeout):
+            raise AssertionError(f"service {name} not available within {timeout} s")
+        future = client.call_async(request)
+        wait_for(future.done, timeout, f"the reply of {name}", poll=0.001)
+        return future.result()
 
     def set_parameters(self, node: str, values: dict[str, Any], atomically: bool = False):
         """Set parameters of ``node`` through its service; returns the SetParametersResult list

@@ -28,20 +28,33 @@ def subscribed_by(node: Node, publishers: Iterable[Publisher], names: Iterable[s
 
 
 class FirstDelivery:
-    """Takes each message once when two subscriptions of one node (a latched and a volatile
-    one) may both receive it: a message is identified by its publication's source timestamp
-    and sequence number (the same on every subscription it reaches); the last ``memory``
-    identities are kept."""
+    """Takes each message once, newest publication last, when two subscriptions of one node
+    (a latched and a volatile one) may both receive it.
+
+    A message is identified by its publication's source timestamp and sequence number (the
+    same on every subscription it reaches); the last ``memory`` identities are kept. A
+    reliable writer that keeps only its last message (a latched publisher, depth 1) may
+    replace a message before it reached one of the two readers; that reader then delivers
+    only the newer message, and the other reader's copy of the older one can come after it.
+    So a message whose source timestamp is older than that of the newest message taken is
+    not taken either: of two references published one after the other, the later one stays
+    in force, as on a single subscription. (The source timestamps are the publishers' wall
+    clocks: across hosts, as synchronised as those clocks.)"""
 
     def __init__(self, memory: int = 64) -> None:
         self._seen: deque[tuple[int, int | None]] = deque(maxlen=memory)
+        self._newest: int | None = None  # source timestamp of the newest message taken [ns]
 
     def first(self, message_info: Mapping[str, Any]) -> bool:
-        """True the first time a message with this ``message_info`` is seen."""
-        key = (message_info.get("source_timestamp"), message_info.get("publication_sequence_number"))
-        if key in self._seen:
+        """True the first time a message with this ``message_info`` is seen, unless it was
+        published before the newest message taken."""
+        stamp = message_info.get("source_timestamp")
+        key = (stamp, message_info.get("publication_sequence_number"))
+        if key in self._seen or (stamp is not None and self._newest is not None and stamp < self._newest):
             return False
         self._seen.append(key)
+        if stamp is not None:
+            self._newest = stamp if self._newest is None else max(self._newest, stamp)
         return True
 
 
