@@ -6,20 +6,25 @@ another and the controllers on the third.
 On time: a flow on /tankN/inlet_flow received within T_s/2 after the sample's level on
 /tankN/level, for every level in a window of WINDOW seconds of steady running; a level
 that never came (a gap of more than 1.5 T_s) is a missed sample too.
+
+The two fleets run at the same time (a module fixture), each in its own ROS domain with its
+own subscriber and its own window; each test judges its fleet's records.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sys
 import time
+from pathlib import Path
 
 import psutil
 import pytest
 
 from support.limits import Q_MAX, Q_MIN, T_S
 from support.netns import Hosts, cannot_make_netns
-from support.processes import Echo, NodeProcess, stop_all, wait_for
+from support.processes import Echo, NodeProcess, ros_environment, stop_all, wait_for
 
 pytestmark = pytest.mark.ros
 
@@ -71,18 +76,6 @@ def _judge(echo: Echo, tanks: int, start: float, end: float) -> dict[int, list[s
     return problems
 
 
-def _watch(echo: Echo, tanks: int, alive) -> tuple[float, float]:
-    """Wait for every tank's flows, the warm-up and the window (the fleet alive all along): the
-    window, on CLOCK_MONOTONIC (the echo's receipt times)."""
-    wait_for(lambda: _flowing(echo, tanks) or not alive(), STARTUP, "every tank's first flow")
-    assert alive(), "the fleet died during start-up"
-    start = time.monotonic() + WARMUP
-    end = start + WINDOW
-    wait_for(lambda: time.monotonic() > end + T_S / 2 or not alive(), WARMUP + WINDOW + T_S, "the end of the window")
-    assert alive(), "the fleet died during the window"
-    return start, end
-
-
 def _workers(process: NodeProcess) -> list[psutil.Process]:
     """The fleet's children once they run the worker (exec'd: until then a forked child has
     neither the worker's command line nor its own session)."""
@@ -94,6 +87,156 @@ def _workers(process: NodeProcess) -> list[psutil.Process]:
         except psutil.NoSuchProcess:
             pass
     return out
+
+
+class FleetRun:
+    """One fleet test's processes (its fleet commands and its subscriber) and what the test
+    judges: the window of steady running (on CLOCK_MONOTONIC, the echo's receipt times) and
+    the problems per tank in it."""
+
+    tanks: int
+
+    def __init__(self) -> None:
+        self.echo: Echo | None = None
+        self.fleets: dict[str, NodeProcess] = {}
+        self.children: dict[str, list[psutil.Process]] = {}
+        self.child_facts: list[tuple[str, bool]] = []  # each child's interpreter, and whether it leads its own group
+        self.start = self.end = None
+        self.problems: dict[int, list[str]] | None = None
+
+    def alive(self) -> bool:
+        return all(f.alive() for f in self.fleets.values())
+
+    def processes(self) -> list[NodeProcess]:
+        return list(self.fleets.values()) + ([self.echo] if self.echo is not None else [])
+
+    def started(self) -> bool:
+        """Each fleet command has its worker children (or one died)."""
+        return all(len(_workers(f)) == self.workers for f in self.fleets.values()) or not self.alive()
+
+    def judge(self) -> None:
+        self.problems = _judge(self.echo, self.tanks, self.start, self.end)
+
+    @contextlib.contextmanager
+    def stopped_on_failure(self):
+        """What the block started is stopped if it fails half-way."""
+        try:
+            yield
+        except BaseException:
+            stop_all(self.processes())
+            raise
+
+
+class OneMachine(FleetRun):
+    """4 tanks in 2 processes (the fleet command, EventsExecutor), the fleet's own watcher on,
+    ending by itself after its duration."""
+
+    tanks, workers = 4, 2
+
+    def __init__(self, env: dict[str, str], logdir: Path) -> None:
+        super().__init__()
+        logdir.mkdir(parents=True, exist_ok=True)
+        self.report = logdir / "fleet.json"
+        with self.stopped_on_failure():
+            self.echo = _echo(self.tanks, env, logdir / "echo.log")
+            self.fleets["fleet"] = _fleet(["--tanks", str(self.tanks), "--processes", str(self.workers), "--warmup",
+                                           str(WARMUP), "--duration", str(WINDOW + T_S), "--json", str(self.report),
+                                           "--domain-id", env["ROS_DOMAIN_ID"]], env, logdir / "fleet.log")
+
+    def finish(self) -> None:
+        fleet = self.fleets["fleet"]
+        self.code = fleet.wait(60)
+        stop_all(self.processes())
+        self.judge()
+
+
+#: The nodes each simulated host runs -> its address on the bridge.
+HOSTS = {"plants": 1, "estimators": 2, "controllers": 3}
+SUBNET = "10.214.{}.{}"
+BRIDGE_ADDRESS = 254  # this side (the test's subscriber) on the bridge
+
+
+class ThreeHosts(FleetRun):
+    """Three network namespaces (the hosts) on a bridge with this side: the plants of 3 tanks
+    on one, their estimators on another, their controllers on the third, each host a fleet
+    command with --network-discovery (the others as static peers); the subscriber on this side
+    of the bridge; SIGINT stops each host's fleet."""
+
+    tanks, workers = 3, 1
+
+    def __init__(self, env: dict[str, str], logdir: Path, hosts: Hosts) -> None:
+        super().__init__()
+        logdir.mkdir(parents=True, exist_ok=True)
+        tag, x = os.getpid() % 10000, os.getpid() % 200 + 20
+        bridge, netns = f"tfb{tag}", {name: f"tankfleet{tag}h{n}" for name, n in HOSTS.items()}
+        veth = {name: f"tf{tag}h{n}" for name, n in HOSTS.items()}
+        here = SUBNET.format(x, BRIDGE_ADDRESS)
+        addresses = {name: SUBNET.format(x, n) for name, n in HOSTS.items()}
+        hosts.bridge(bridge, here)
+        for name in HOSTS:
+            hosts.host(netns[name], veth[name], addresses[name], bridge=bridge)
+        with self.stopped_on_failure():
+            for name in HOSTS:
+                peers = ";".join([here] + [a for n, a in addresses.items() if n != name])
+                self.fleets[name] = _fleet(["--no-watch", "--network-discovery", "--tanks", str(self.tanks),
+                                            "--processes", str(self.workers), "--nodes", name,
+                                            "--domain-id", env["ROS_DOMAIN_ID"]],
+                                           dict(env, ROS_STATIC_PEERS=peers), logdir / f"{name}.log",
+                                           prefix=hosts.exec_prefix(netns[name]))
+            self.echo = _echo(self.tanks, dict(env, ROS_AUTOMATIC_DISCOVERY_RANGE="SUBNET",
+                                               ROS_STATIC_PEERS=";".join(addresses.values())), logdir / "echo.log")
+
+    def finish(self) -> None:
+        self.ranges = {name: cs[0].environ()["ROS_AUTOMATIC_DISCOVERY_RANGE"] for name, cs in self.children.items()}
+        stop_all(list(self.fleets.values()), timeout=15)
+        self.codes = {name: f.process.returncode for name, f in self.fleets.items()}
+        stop_all(self.processes())
+        self.judge()
+
+
+def _watch(runs: list[FleetRun]) -> None:
+    """Each run's window: from WARMUP after every tank of it has its first flow, WINDOW long
+    (the run's fleets alive all along); returns when every window is over."""
+    deadline = time.monotonic() + STARTUP
+    while any(r.start is None for r in runs):
+        for r in runs:
+            assert r.alive(), f"{type(r).__name__}: the fleet died during start-up"
+            if r.start is None and _flowing(r.echo, r.tanks):
+                r.start = time.monotonic() + WARMUP
+                r.end = r.start + WINDOW
+        assert time.monotonic() < deadline, f"timed out after {STARTUP} s waiting for every tank's first flow"
+        time.sleep(0.02)
+    while any(time.monotonic() <= r.end + T_S / 2 for r in runs):
+        for r in runs:
+            if time.monotonic() <= r.end + T_S / 2:
+                assert r.alive(), f"{type(r).__name__}: the fleet died during the window"
+        time.sleep(0.02)
+
+
+@pytest.fixture(scope="module")
+def fleet_runs(tmp_path_factory):
+    """The one-machine fleet and (where this process can make network namespaces) the
+    three-host fleet, run at the same time: {"one machine": OneMachine, "three hosts": ThreeHosts}."""
+    base = tmp_path_factory.mktemp("fleets")
+    with contextlib.ExitStack() as cleanup:  # on leaving: the processes stopped, then the hosts removed
+        hosts = None if cannot_make_netns() else cleanup.enter_context(Hosts())
+        runs: dict[str, FleetRun] = {}
+        cleanup.callback(lambda: stop_all([p for r in runs.values() for p in r.processes()], timeout=15))
+        runs["one machine"] = OneMachine(ros_environment(), base / "one_machine")
+        if hosts is not None:
+            runs["three hosts"] = ThreeHosts(ros_environment(), base / "three_hosts", hosts)
+        wait_for(lambda: all(r.started() for r in runs.values()), 30, "each fleet command's children")
+        for r in runs.values():
+            r.children = {name: _workers(f) for name, f in r.fleets.items()}
+            r.child_facts = [(c.cmdline()[0], os.getpgid(c.pid) == c.pid) for cs in r.children.values() for c in cs]
+        _watch(list(runs.values()))
+        for r in runs.values():
+            r.finish()
+        yield runs
+
+
+def _orphans(run: FleetRun) -> list[psutil.Process]:
+    return [c for cs in run.children.values() for c in cs if c.is_running() and c.status() != psutil.STATUS_ZOMBIE]
 
 
 def test_fleet_judges_each_sample():
@@ -109,87 +252,36 @@ def test_fleet_judges_each_sample():
     assert sorted(round(x, 6) for x in result.latencies) == sorted(round(x, 6) for x in (0.01, 0.6 * T_S, 0.02, 0.03))
 
 
-def test_fleet_on_one_machine(ros_env, tmp_path):
-    """4 tanks in 2 processes (the fleet command, EventsExecutor): every flow of 12 s of steady
-    running on time as the test's own subscriber sees it and as the fleet's watcher reports; the
-    fleet ends by itself after its duration, its children with it."""
-    tanks, report = 4, tmp_path / "fleet.json"
-    echo = _echo(tanks, ros_env, tmp_path / "echo.log")
-    fleet = None
-    try:
-        fleet = _fleet(["--tanks", str(tanks), "--processes", "2", "--warmup", str(WARMUP),
-                        "--duration", str(WINDOW + T_S), "--json", str(report),
-                        "--domain-id", ros_env["ROS_DOMAIN_ID"]], ros_env, tmp_path / "fleet.log")
-        wait_for(lambda: len(_workers(fleet)) == 2 or not fleet.alive(), 30, "the fleet's two children")
-        children = _workers(fleet)
-        assert [c.cmdline()[0] for c in children] == [sys.executable] * 2
-        assert all(os.getpgid(c.pid) == c.pid for c in children), "each child in its own process group"
-        start, end = _watch(echo, tanks, fleet.alive)
-        assert fleet.wait(60) == 0, fleet.output()[-3000:]
-    finally:
-        stop_all([echo] + ([fleet] if fleet is not None else []))
-    assert not [c for c in children if c.is_running() and c.status() != psutil.STATUS_ZOMBIE], "orphaned children"
-    problems = _judge(echo, tanks, start, end)
-    assert not problems, problems
-    run = json.loads(report.read_text())["runs"][0]
-    assert run["tanks"] == tanks and run["processes"] == 2 and run["tanks_per_process"] == [2, 2]
-    assert run["missed_samples"] == 0, run["missed_per_tank"]
-    assert run["samples"] >= tanks * int(WINDOW / T_S)
-    assert run["latency_s"]["p99"] < T_S / 2
-    assert run["cpu_per_tank_sample_ms"] > 0 and run["rss_per_tank_mb"] > 0
-    assert run["children_exit_codes"] == [0, 0], "the children stopped by themselves on SIGINT"
-    print(f"fleet of {tanks}: latency p50 {run['latency_s']['p50'] * 1e3:.1f} ms, p99 "
-          f"{run['latency_s']['p99'] * 1e3:.1f} ms, CPU {run['cpu_per_tank_sample_ms']:.1f} ms per tank-sample, "
-          f"RSS {run['rss_per_tank_mb']:.0f} MB per tank")
-
-
-# -- three hosts -------------------------------------------------------------------------------
-
-HOSTS = {"plants": 1, "estimators": 2, "controllers": 3}  # the nodes each host runs -> its address
-SUBNET = "10.214.{}.{}"
-BRIDGE_ADDRESS = 254  # this side (the test's subscriber) on the bridge
+def test_fleet_on_one_machine(fleet_runs):
+    """4 tanks in 2 processes: every flow of 12 s of steady running on time as the test's own
+    subscriber sees it and as the fleet's watcher reports; the fleet ends by itself after its
+    duration, its children with it."""
+    run = fleet_runs["one machine"]
+    assert [python for python, _ in run.child_facts] == [sys.executable] * 2
+    assert all(own_group for _, own_group in run.child_facts), "each child in its own process group"
+    assert run.code == 0, run.fleets["fleet"].output()[-3000:]
+    assert not _orphans(run), "orphaned children"
+    assert not run.problems, run.problems
+    report = json.loads(run.report.read_text())["runs"][0]
+    tanks = run.tanks
+    assert report["tanks"] == tanks and report["processes"] == 2 and report["tanks_per_process"] == [2, 2]
+    assert report["missed_samples"] == 0, report["missed_per_tank"]
+    assert report["samples"] >= tanks * int(WINDOW / T_S)
+    assert report["latency_s"]["p99"] < T_S / 2
+    assert report["cpu_per_tank_sample_ms"] > 0 and report["rss_per_tank_mb"] > 0
+    assert report["children_exit_codes"] == [0, 0], "the children stopped by themselves on SIGINT"
+    print(f"fleet of {tanks}: latency p50 {report['latency_s']['p50'] * 1e3:.1f} ms, p99 "
+          f"{report['latency_s']['p99'] * 1e3:.1f} ms, CPU {report['cpu_per_tank_sample_ms']:.1f} ms per tank-sample, "
+          f"RSS {report['rss_per_tank_mb']:.0f} MB per tank")
 
 
 @pytest.mark.skipif(bool(cannot_make_netns()), reason=cannot_make_netns() or "ok")
-def test_fleet_over_three_hosts(ros_env, tmp_path):
-    """Three network namespaces (the hosts) on a bridge with this side: the plants of 3 tanks on
-    one, their estimators on another, their controllers on the third, each host a fleet command
-    with --network-discovery (the others as static peers); every flow of 12 s of steady running
-    on time as the test's subscriber on this side of the bridge sees it; SIGINT stops each host's
-    fleet with its children."""
-    tanks, tag = 3, os.getpid() % 10000
-    x = os.getpid() % 200 + 20
-    bridge, netns = f"tfb{tag}", {name: f"tankfleet{tag}h{n}" for name, n in HOSTS.items()}
-    veth = {name: f"tf{tag}h{n}" for name, n in HOSTS.items()}
-    here = SUBNET.format(x, BRIDGE_ADDRESS)
-    addresses = {name: SUBNET.format(x, n) for name, n in HOSTS.items()}
-    fleets, echo = {}, None
-    with Hosts() as hosts:
-        hosts.bridge(bridge, here)
-        for name in HOSTS:
-            hosts.host(netns[name], veth[name], addresses[name], bridge=bridge)
-        try:
-            for name in HOSTS:
-                peers = ";".join([here] + [a for n, a in addresses.items() if n != name])
-                env = dict(ros_env, ROS_STATIC_PEERS=peers)
-                fleets[name] = _fleet(["--no-watch", "--network-discovery", "--tanks", str(tanks), "--processes", "1",
-                                       "--nodes", name, "--domain-id", ros_env["ROS_DOMAIN_ID"]], env,
-                                      tmp_path / f"{name}.log", prefix=hosts.exec_prefix(netns[name]))
-            echo = _echo(tanks, dict(ros_env, ROS_AUTOMATIC_DISCOVERY_RANGE="SUBNET",
-                                     ROS_STATIC_PEERS=";".join(addresses.values())), tmp_path / "echo.log")
-            wait_for(lambda: all(len(_workers(f)) == 1 for f in fleets.values()) or
-                     not all(f.alive() for f in fleets.values()), 30, "each host's fleet child")
-            children = {name: _workers(f) for name, f in fleets.items()}
-            start, end = _watch(echo, tanks, lambda: all(f.alive() for f in fleets.values()))
-            for name, f in fleets.items():
-                environ = children[name][0].environ()
-                assert environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SUBNET", name
-            stop_all(list(fleets.values()), timeout=15)
-            codes = {name: f.process.returncode for name, f in fleets.items()}
-            assert set(codes.values()) == {130}, {n: (c, fleets[n].output()[-2000:]) for n, c in codes.items()}
-            orphans = [c for cs in children.values() for c in cs if c.is_running() and c.status() != psutil.STATUS_ZOMBIE]
-            assert not orphans, orphans
-            problems = _judge(echo, tanks, start, end)
-            assert not problems, problems
-        finally:
-            stop_all(list(fleets.values()) + ([echo] if echo is not None else []))
+def test_fleet_over_three_hosts(fleet_runs):
+    """The plants, estimators and controllers of 3 tanks on three hosts: every flow of 12 s of
+    steady running on time as the subscriber on this side of the bridge sees it; each host's
+    fleet discovers over the subnet and stops with its children on SIGINT."""
+    run = fleet_runs["three hosts"]
+    assert set(run.ranges.values()) == {"SUBNET"}, run.ranges
+    assert set(run.codes.values()) == {130}, {n: (c, run.fleets[n].output()[-2000:]) for n, c in run.codes.items()}
+    assert not _orphans(run), _orphans(run)
+    assert not run.problems, run.problems
