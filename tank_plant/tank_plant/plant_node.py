@@ -22,6 +22,7 @@ Clock modes (parameter ``clock_mode``, read-only):
 from __future__ import annotations
 
 import time
+from typing import NoReturn
 
 from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
@@ -371,8 +372,8 @@ class PlantNode(Node):
             self._publish_clock()
 
 
-def main(args: list[str] | None = None) -> int:
-    return run_node(PlantNode, args)
+def main(args: list[str] | None = None) -> NoReturn:
+    run_node(PlantNode, args)
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import sys
 from functools import partial
+from typing import NoReturn
 
 from rclpy.parameter import Parameter
 
@@ -35,10 +36,10 @@ def factories(spec: list[dict]) -> list:
     return out
 
 
-def main() -> int:
+def main() -> NoReturn:
     with open(sys.argv[1]) as handle:
         spec = json.load(handle)
-    return run_nodes(factories(spec), sys.argv[2:])
+    run_nodes(factories(spec), sys.argv[2:])
 
 
 if __name__ == "__main__":
