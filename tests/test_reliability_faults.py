@@ -202,7 +202,7 @@ class Run:
 
     def children(self) -> dict[str, psutil.Process]:
         out = {}
-        for child in psutil.Process(self.process.pid).children(recursive=True):
+        for child in psutil.Process(self.process.pid).children():  # the nodes, not a compiler a node runs
             module = next((a for a in child.cmdline() if a.startswith("tank_")), "")
             out[module.split(".")[-1]] = child
         return out

@@ -12,6 +12,7 @@ import time
 from std_msgs.msg import Float64
 
 from tank_plant.ros.names import DATA_QOS
+from tank_plant.ros.runner import end_process
 from script_node import script_node, spin_until
 
 
@@ -32,4 +33,4 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    end_process(main(sys.argv[1:]))

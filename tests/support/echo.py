@@ -14,6 +14,7 @@ import rclpy
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 from tank_plant.ros.names import message_class
+from tank_plant.ros.runner import end_process
 from script_node import script_node
 LATCHED = {"setpoint", "reference_trajectory", "controller_mode"}
 
@@ -62,4 +63,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    end_process(main())
