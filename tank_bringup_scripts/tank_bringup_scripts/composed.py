@@ -8,15 +8,14 @@ classes the separate executables run; composing them saves a process per node
 from __future__ import annotations
 
 import sys
-from typing import NoReturn
 
 from tank_bringup_scripts.reference_publisher import ReferencePublisher
 from tank_estimator.estimator_node import EstimatorNode
 from tank_mpc.controller_node import ControllerNode
 from tank_plant.plant_node import PlantNode
 from tank_plant.ros.runner import run_nodes
-def main(args: list[str] | None = None) -> NoReturn:
-    run_nodes([ReferencePublisher, EstimatorNode, ControllerNode, PlantNode], args)
+def main(args: list[str] | None = None) -> int:
+    return run_nodes([ReferencePublisher, EstimatorNode, ControllerNode, PlantNode], args)
 
 
 if __name__ == "__main__":

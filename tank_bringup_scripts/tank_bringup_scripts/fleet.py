@@ -50,7 +50,6 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import NoReturn
 
 from tank_bringup_scripts.run import DEFAULT_DOMAIN_ID, Stack, stack_environment
 from tank_plant.modes import MODES
@@ -173,12 +172,12 @@ def executor_class(name: str):
     return EXECUTORS[name]
 
 
-def run_worker(args: argparse.Namespace) -> NoReturn:
+def run_worker(args: argparse.Namespace) -> int:
     from tank_plant.ros.runner import run_nodes
 
     first, last = (int(v) for v in args.worker.split("-"))
-    run_nodes(node_factories(range(first, last + 1), args.nodes, args.mode, args.parameter_services),
-              ["--ros-args", "--log-level", args.log_level], executor_class=executor_class(args.executor))
+    return run_nodes(node_factories(range(first, last + 1), args.nodes, args.mode, args.parameter_services),
+                     ["--ros-args", "--log-level", args.log_level], executor_class=executor_class(args.executor))
 
 
 # -- the watcher ---------------------------------------------------------------------------------
@@ -469,7 +468,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.worker:
-        run_worker(args)
+        return run_worker(args)
     if (args.processes is not None and args.processes < 1) or args.duration <= 0.0 or args.warmup < 0.0:
         parser.error("--processes must be >= 1, --duration > 0 and --warmup >= 0")
     env = stack_environment(args.domain_id, not args.network_discovery)

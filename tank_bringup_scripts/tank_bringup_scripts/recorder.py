@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import sys
 import time
-from typing import NoReturn
 
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
@@ -149,8 +148,8 @@ class Recorder(Node):
         super().destroy_node()
 
 
-def main(args: list[str] | None = None) -> NoReturn:
-    run_node(Recorder, args, drain=lambda recorder: sum(recorder.counts.values()))
+def main(args: list[str] | None = None) -> int:
+    return run_node(Recorder, args, drain=lambda recorder: sum(recorder.counts.values()))
 
 
 if __name__ == "__main__":

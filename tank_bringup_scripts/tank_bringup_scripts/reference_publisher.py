@@ -9,8 +9,6 @@ still gets it. A single breakpoint is published as a constant ``setpoint``
 """
 from __future__ import annotations
 
-from typing import NoReturn
-
 from builtin_interfaces.msg import Duration
 from rclpy.node import Node
 from std_msgs.msg import Float64
@@ -52,8 +50,8 @@ class ReferencePublisher(Node):
         self.get_logger().info(f"reference: levels {profile.levels} m from t = {profile.times} s")
 
 
-def main(args: list[str] | None = None) -> NoReturn:
-    run_node(ReferencePublisher, args)
+def main(args: list[str] | None = None) -> int:
+    return run_node(ReferencePublisher, args)
 
 
 if __name__ == "__main__":

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import math
 import time
-from typing import NoReturn
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.clock import Clock, ClockType
@@ -187,8 +186,8 @@ class EstimatorNode(Node):
         self._last_problem = ""
 
 
-def main(args: list[str] | None = None) -> NoReturn:
-    run_node(EstimatorNode, args)
+def main(args: list[str] | None = None) -> int:
+    return run_node(EstimatorNode, args)
 
 
 if __name__ == "__main__":

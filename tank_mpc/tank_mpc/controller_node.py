@@ -30,7 +30,6 @@ from __future__ import annotations
 import inspect
 import math
 import time
-from typing import NoReturn
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.clock import Clock, ClockType
@@ -390,8 +389,8 @@ class FirstDeliveryCallback:
             self.callback(msg)
 
 
-def main(args: list[str] | None = None) -> NoReturn:
-    run_node(ControllerNode, args)
+def main(args: list[str] | None = None) -> int:
+    return run_node(ControllerNode, args)
 
 
 if __name__ == "__main__":

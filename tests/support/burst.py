@@ -12,7 +12,6 @@ import time
 from std_msgs.msg import Float64
 
 from tank_plant.ros.names import DATA_QOS
-from tank_plant.ros.runner import end_process
 from script_node import script_node, spin_until
 
 
@@ -33,4 +32,4 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    end_process(main(sys.argv[1:]))
+    sys.exit(main(sys.argv[1:]))

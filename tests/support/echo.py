@@ -14,7 +14,6 @@ import rclpy
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 from tank_plant.ros.names import message_class
-from tank_plant.ros.runner import end_process
 from script_node import script_node
 LATCHED = {"setpoint", "reference_trajectory", "controller_mode"}
 
@@ -63,4 +62,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    end_process(main())
+    sys.exit(main())

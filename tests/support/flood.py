@@ -19,7 +19,6 @@ from std_msgs.msg import Float64
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from tank_plant.ros.names import COMMAND_QOS, Topics
-from tank_plant.ros.runner import end_process
 from script_node import script_node, spin_until
 
 #: The setpoints of the flood, in turn [m]: impossible, out of range, valid.
@@ -60,4 +59,4 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    end_process(main(sys.argv[1:]))
+    sys.exit(main(sys.argv[1:]))

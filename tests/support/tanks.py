@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import sys
 from functools import partial
-from typing import NoReturn
 
 from rclpy.parameter import Parameter
 
@@ -36,10 +35,10 @@ def factories(spec: list[dict]) -> list:
     return out
 
 
-def main() -> NoReturn:
+def main() -> int:
     with open(sys.argv[1]) as handle:
         spec = json.load(handle)
-    run_nodes(factories(spec), sys.argv[2:])
+    return run_nodes(factories(spec), sys.argv[2:])
 
 
 if __name__ == "__main__":

@@ -22,7 +22,6 @@ import yaml
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from tank_plant.ros.names import message_class
-from tank_plant.ros.runner import end_process
 from script_node import script_node
 
 KEEP_ALIVE = 0.1  # s, as ros2topic's --keep-alive default
@@ -96,4 +95,4 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    end_process(main(sys.argv[1:]))
+    sys.exit(main(sys.argv[1:]))

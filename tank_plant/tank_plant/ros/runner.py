@@ -2,13 +2,11 @@
 from __future__ import annotations
 
 import argparse
-import atexit
-import os
 import signal
 import sys
 import time
 from collections.abc import Callable, Iterable
-from typing import Any, NoReturn
+from typing import Any
 
 import rclpy
 from rclpy.duration import Duration
@@ -72,30 +70,11 @@ def executor_option(args: list[str] | None) -> Callable[..., Executor]:
     return EXECUTORS[own.executor]
 
 
-def end_process(code: int) -> NoReturn:
-    """End the node process with exit status ``code``, once its nodes are destroyed and ROS
-    is shut down: the exit handlers run (``atexit``, e.g. a compiler still running for the
-    process is stopped) and the standard streams are flushed; then ``os._exit`` leaves out
-    the interpreter's own finalization, which adds nothing after that but takes 0.27 s of
-    wall time and 0.2 s of CPU in a controller process (the teardown of the modules of
-    CasADi, NumPy and rclpy): from SIGINT to exit 0.36 -> 0.06 s."""
-    try:
-        atexit._run_exitfuncs()
-    finally:
-        for stream in (sys.stdout, sys.stderr):
-            try:
-                stream.flush()
-            except (OSError, ValueError):  # a closed or broken pipe: nothing more to say
-                pass
-        os._exit(code)
-
-
 def run_node(factory: Callable[[], Node], args: list[str] | None = None,
              drain: Callable[[Node], int] | None = None,
-             executor_class: Callable[[], Executor] | None = None) -> NoReturn:
-    """Create the node and spin it until Ctrl-C, SIGTERM or shutdown, then end the process
-    (see :func:`run_nodes`)."""
-    run_nodes([factory], args, drain, executor_class)
+             executor_class: Callable[[], Executor] | None = None) -> int:
+    """Create the node and spin it until Ctrl-C, SIGTERM or shutdown (see :func:`run_nodes`)."""
+    return run_nodes([factory], args, drain, executor_class)
 
 
 #: With ``drain``: after a signal, messages already received are handled until none
@@ -106,11 +85,10 @@ DRAIN_LIMIT = 3.0
 
 def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = None,
               drain: Callable[[Node], int] | None = None,
-              executor_class: Callable[[], Executor] | None = None) -> NoReturn:
-    """A node process's main loop: create the nodes, compose them in one executor
-    (``executor_class()``, default: the process's ``--executor`` option, see
-    :func:`executor_option`), spin until Ctrl-C, SIGTERM or shutdown, then end the process
-    (:func:`end_process`, exit status 0).
+              executor_class: Callable[[], Executor] | None = None) -> int:
+    """Create the nodes, compose them in one executor (``executor_class()``, default: the
+    process's ``--executor`` option, see :func:`executor_option`), spin until Ctrl-C,
+    SIGTERM or shutdown.
 
     Spins with a short timeout so that a signal always ends the loop, after the callback
     in progress (a signal is never raised inside a callback, where rclpy's EventsExecutor
@@ -119,14 +97,14 @@ def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = 
     acknowledge what it sent (so a recorder gets the last samples), and with ``drain``
     (the recorder: a count of the messages it has handled) the messages already delivered
     are handled, until the count stops growing. A node that cannot start (a bad parameter
-    file, a missing security enclave) prints why and the process exits with status 2."""
+    file, a missing security enclave) prints why and the function returns 2."""
     factories = list(factories)
     executor_class = executor_option(args) if executor_class is None else executor_class
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:  # noqa: BLE001 - e.g. an unreadable --params-file
         print(f"[FATAL] cannot start: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
-        end_process(2)
+        return 2
     deferred: list[int] = []  # signals received: they end the run between two turns of the executor
 
     def defer(signum: int, frame: Any) -> None:
@@ -167,4 +145,4 @@ def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = 
         for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown()
-    end_process(code)
+    return code
