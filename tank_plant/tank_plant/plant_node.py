@@ -22,7 +22,6 @@ Clock modes (parameter ``clock_mode``, read-only):
 from __future__ import annotations
 
 import time
-from typing import NoReturn
 
 from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
@@ -352,7 +351,7 @@ class PlantNode(Node):
             self.get_logger().info(f"stop_time reached at t = {self.t} s after {self.k} samples")
             for publisher in self._own_publishers():  # let every subscriber (the recorder) get the last samples
                 publisher.wait_for_all_acked(Duration(seconds=2.0))
-            raise SystemExit(0)
+            self.context.try_shutdown()  # the node's process ends its spin loop, exit status 0
         return self.finished
 
     def _on_lockstep_watchdog(self) -> None:
@@ -372,8 +371,8 @@ class PlantNode(Node):
             self._publish_clock()
 
 
-def main(args: list[str] | None = None) -> NoReturn:
-    run_node(PlantNode, args)
+def main(args: list[str] | None = None) -> int:
+    return run_node(PlantNode, args)
 
 
 if __name__ == "__main__":
