@@ -1,8 +1,10 @@
 """Child processes of tests on real DDS, started with the run script's own launcher.
 
 Every test gets its own ROS domain (:func:`next_domain_id`, the ``ros_env`` fixture) with
-localhost-only discovery over UDP (no Fast DDS shared-memory files left in /dev/shm by
-nodes killed with SIGKILL). A child is started by :class:`tank_bringup_scripts.run.Stack`,
+localhost-only discovery, and ``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``. That variable takes effect
+where a test widens the range to SUBNET (the simulated hosts: they share /dev/shm, so only UDP
+makes them separate hosts); with LOCALHOST, rmw_fastrtps sets up shared memory besides UDP
+whatever it says (measured: the nodes map their ``/dev/shm/fastrtps_port*`` files). A child is started by :class:`tank_bringup_scripts.run.Stack`,
 as the run script starts its nodes: the venv's Python, its own session, its output in a
 log file, SIGINT when the test process dies; and it is always stopped: SIGINT, then
 SIGKILL after a timeout.
