@@ -11,6 +11,7 @@ the block quietly. :func:`spin_until` spins the node until a condition holds.
 """
 from __future__ import annotations
 
+import gc
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 
@@ -35,6 +36,7 @@ def script_node(name: str, namespace: str | None = None, args: Sequence[str] | N
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
+        gc.freeze()  # as tank_plant.ros.runner.run_nodes: the exit need not collect the imports
 
 
 def spin_until(node: Node, condition: Callable[[], bool], period: float = SPIN_PERIOD) -> None:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import signal
 import sys
 import time
@@ -145,4 +146,8 @@ def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = 
         for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown()
+        # Nothing of the nodes is left to collect: the interpreter's exit then skips collecting
+        # what the imports made (a controller process: SIGINT to exit 0.36-0.43 -> 0.16-0.25 s,
+        # 0.15-0.35 s less CPU). Its own finalization, and Fast DDS's, run as before.
+        gc.freeze()
     return code
