@@ -95,7 +95,8 @@ def test_estimator_killed_and_restarted(stack_factory):
     target = steady_flow(1.2) - float(stale[-1]["disturbance_estimate_m3s"])
     assert abs(flows[-1] - target) < 1e-9, (flows, target)
     after = [s for s in samples if s["wall"] > t_restart][-10:]
-    assert all(s["level"] == OK and s["message"] == "optimal" for s in after)
+    assert all(s["level"] == OK and s["message"] == "optimal" for s in after), \
+        [(s["level"], s["message"], s["estimate_age_s"]) for s in after]
     print(f"estimator killed at sample {killed_at}, restarted at {restarted_at}, level within 1 cm "
           f"from sample {back_at - 10}")
 
