@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import gc
 import os
 import signal
 import subprocess
@@ -308,6 +309,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             stack.stop_all(monitor.spin)
             monitor.close()
+            gc.freeze()  # as the nodes do (tank_plant.ros.runner.run_nodes): the exit need not collect the imports
         for s, handler in previous.items():
             signal.signal(s, handler)
     unclean = [c for c in stack.children if c.process.returncode not in (0, -signal.SIGINT, 130)]
