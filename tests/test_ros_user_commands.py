@@ -65,25 +65,12 @@ class StatusWatch:
         return [s["reference_levels_m"] for s in self.controller if "reference_levels_m" in s]
 
 
-class Publish:
-    """One ``ros2 topic pub`` command in its own process, started ahead (its interpreter and
-    imports ready: ``--start-file``) and run to its end by :meth:`run`."""
-
-    def __init__(self, args: list[str], env: dict, log: Path) -> None:
-        self.go = log.with_suffix(".go")
-        self.process = NodeProcess([sys.executable, str(SUPPORT / "topic_pub.py"), *args, "--start-file",
-                                    str(self.go)], env, log)
-
-    def run(self) -> None:
-        try:
-            self.go.touch()
-            assert self.process.wait(30) == 0, self.process.output()
-        finally:
-            self.process.stop()
-
-
 def publish(args: list[str], env: dict, log: Path) -> None:
-    Publish(args, env, log).run()
+    process = NodeProcess([sys.executable, str(SUPPORT / "topic_pub.py"), *args], env, log)
+    try:
+        assert process.wait(30) == 0, process.output()
+    finally:
+        process.stop()
 
 
 def test_readme_names_a_publish_command_for_every_commanded_topic():
@@ -100,17 +87,10 @@ def test_readme_reference_commands_take_effect_every_time(ros_env, tmp_path, sto
     try:
         watch = StatusWatch(client)
         wait_for(lambda: any("t_s" in s for s in watch.controller), 60, "the stack's first sample")
-        def setpoint(i: int) -> Publish:  # the i-th command, started ahead
-            args = with_values(commands[f"{NS}/setpoint"], lambda v: v.update(data=round(0.5 + 0.05 * i, 2)))
-            command = Publish(args, ros_env, tmp_path / f"pub_setpoint_{i}.log")
-            stop_at_teardown.append(command.process)  # stopped if the test ends before its turn
-            return command
-
-        following = setpoint(0)
         for i in range(REPEATS):
             level = round(0.5 + 0.05 * i, 2)
-            current, following = following, (setpoint(i + 1) if i + 1 < REPEATS else None)
-            current.run()
+            args = with_values(commands[f"{NS}/setpoint"], lambda v: v.update(data=level))
+            publish(args, ros_env, tmp_path / f"pub_setpoint_{i}.log")
             wait_for(lambda: str([level]) in watch.references(), 10, f"setpoint #{i} = {level} taking effect")
         wait_for(lambda: float(watch.controller[-1].get("reference_m", "nan")) == level, 10,
                  f"a sample solved for the last setpoint {level}")

@@ -7,25 +7,19 @@ A new node, a publisher with the preset ``default`` QoS (reliable, volatile, kee
 unless an option says otherwise; it waits until it has matched ``-w`` subscriptions
 (default 1 with ``--once``/``-t``, else 0), polling every 0.1 s; publishes VALUES (YAML)
 ``times`` times at ``rate`` Hz, the first at once; stays alive 0.1 s and exits.
-
-``--start-file PATH`` (not an option of ros2topic): nothing of ROS starts before PATH exists,
-so a test can start the process ahead, its interpreter and imports ready when it says go.
 """
 from __future__ import annotations
 
 import argparse
 import sys
 import time
-from pathlib import Path
 
 import yaml
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from tank_plant.ros.names import message_class
 from script_node import script_node
-
 KEEP_ALIVE = 0.1  # s, as ros2topic's --keep-alive default
-START_POLL = 0.005  # s, how often --start-file is looked for
 
 
 def set_fields(msg, values: dict):
@@ -59,7 +53,6 @@ def parse(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--qos-reliability", default="reliable", choices=["reliable", "best_effort"])
     parser.add_argument("--qos-depth", type=int, default=10)
     parser.add_argument("--qos-history", default="keep_last", choices=["keep_last", "keep_all"])
-    parser.add_argument("--start-file", type=Path, default=None)
     args = parser.parse_args(argv)
     if args.once:
         args.times = 1
@@ -70,8 +63,6 @@ def parse(argv: list[str]) -> argparse.Namespace:
 
 def main(argv: list[str]) -> int:
     args = parse(argv)
-    while args.start_file is not None and not args.start_file.exists():
-        time.sleep(START_POLL)
     qos = QoSProfile(
         history=HistoryPolicy.KEEP_LAST if args.qos_history == "keep_last" else HistoryPolicy.KEEP_ALL,
         depth=args.qos_depth,
