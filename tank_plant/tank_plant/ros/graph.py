@@ -53,8 +53,8 @@ class FirstDelivery:
         if key in self._seen or (stamp is not None and self._newest is not None and stamp < self._newest):
             return False
         self._seen.append(key)
-        if stamp is not None:
-            self._newest = stamp if self._newest is None else max(self._newest, stamp)
+        if stamp is not None:  # not older than the newest taken (refused above): the newest now
+            self._newest = stamp
         return True
 
 
