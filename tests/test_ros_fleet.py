@@ -94,7 +94,8 @@ class FleetRun:
     judges: the window of steady running (on CLOCK_MONOTONIC, the echo's receipt times) and
     the problems per tank in it."""
 
-    tanks: int
+    tanks: int  # tanks of the run
+    workers: int  # worker children of each of its fleet commands
 
     def __init__(self) -> None:
         self.echo: Echo | None = None
