@@ -24,4 +24,17 @@
       <heartbeatPeriod><sec>0</sec><nanosec>50000000</nanosec></heartbeatPeriod>
     </times>
   </data_writer>
+  <!-- The response writer of every service (rmw_fastrtps loads the profile named "service").
+       A service drops a response when its writer has not yet matched the client's response
+       reader after max_blocking_time (default 0.1 s; rclpy then warns "failed to send response
+       (timeout)" and the client never gets a reply). On a busy machine, and after a process of
+       the domain was killed, that match took longer; the service now waits up to 1 s for it. -->
+  <data_writer profile_name="service">
+    <qos>
+      <reliability><max_blocking_time><sec>1</sec><nanosec>0</nanosec></max_blocking_time></reliability>
+    </qos>
+    <times>
+      <heartbeatPeriod><sec>0</sec><nanosec>50000000</nanosec></heartbeatPeriod>
+    </times>
+  </data_writer>
 </profiles>
