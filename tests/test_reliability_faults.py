@@ -192,7 +192,11 @@ class Run:
         self.process = NodeProcess([sys.executable, "-m", "tank_bringup_scripts.run", "--duration", str(duration),
                                     "--bag", str(self.bag), "--domain-id", str(self.domain), "--quiet"],
                                    env, tmp_path / "run.log")
-        self.probe = Probe(env)
+        try:
+            self.probe = Probe(env)
+        except BaseException:
+            self.process.stop()
+            raise
         self.probe.subscribe("/tank/true_level", Float64)
         self.probe.subscribe("/tank/inlet_flow", Float64)
 

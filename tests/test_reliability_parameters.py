@@ -89,9 +89,13 @@ class NodeRig:
         params = {"sample_time": 0.2}
         if name == "controller":
             params.update(estimate_wait=0.08, estimate_timeout=0.8)
-        self.process = start_node(name, env, logdir, params)
-        self.probe = Probe(env)
-        self.probe.call(ListParameters, f"{self.fqn}/list_parameters", ListParameters.Request(), timeout=60)
+        self.process, self.probe = start_node(name, env, logdir, params), None
+        try:
+            self.probe = Probe(env)
+            self.probe.call(ListParameters, f"{self.fqn}/list_parameters", ListParameters.Request(), timeout=60)
+        except BaseException:
+            self.close()
+            raise
 
     def all_parameters(self) -> dict:
         names = list(self.probe.call(ListParameters, f"{self.fqn}/list_parameters", ListParameters.Request()).result.names)
@@ -111,7 +115,8 @@ class NodeRig:
 
     def close(self) -> None:
         try:
-            self.probe.close()
+            if self.probe is not None:
+                self.probe.close()
         finally:
             stop_all([self.process])
 

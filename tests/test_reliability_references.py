@@ -43,15 +43,20 @@ class ControllerRig:
     def __init__(self, env, logdir) -> None:
         self.controller = start_node("controller", env, logdir, {"sample_time": T_S, "estimate_wait": 0.08,
                                                                  "estimate_timeout": 0.8})
-        self.probe = Probe(env)
-        self.probe.subscribe("/diagnostics", DiagnosticArray)
-        self.estimator = FakeEstimator(self.probe, T_S)
-        self.setpoint = self.probe.publisher("/tank/setpoint", Float64, LATCHED_QOS)
-        self.trajectory = self.probe.publisher("/tank/reference_trajectory", JointTrajectory, LATCHED_QOS)
-        wait_for(lambda: self.estimator.connected() and self.setpoint.get_subscription_count() > 0
-                 and self.trajectory.get_subscription_count() > 0, 60, "the controller to connect")
-        self.estimator.start()
-        self.reset()
+        self.probe = self.estimator = None
+        try:
+            self.probe = Probe(env)
+            self.probe.subscribe("/diagnostics", DiagnosticArray)
+            self.estimator = FakeEstimator(self.probe, T_S)
+            self.setpoint = self.probe.publisher("/tank/setpoint", Float64, LATCHED_QOS)
+            self.trajectory = self.probe.publisher("/tank/reference_trajectory", JointTrajectory, LATCHED_QOS)
+            wait_for(lambda: self.estimator.connected() and self.setpoint.get_subscription_count() > 0
+                     and self.trajectory.get_subscription_count() > 0, 60, "the controller to connect")
+            self.estimator.start()
+            self.reset()
+        except BaseException:
+            self.close()
+            raise
 
     def reset(self) -> None:
         """The good setpoint in force (for three samples)."""
@@ -93,8 +98,10 @@ class ControllerRig:
 
     def close(self) -> None:
         try:
-            self.estimator.stop()
-            self.probe.close()
+            if self.estimator is not None:
+                self.estimator.stop()
+            if self.probe is not None:
+                self.probe.close()
         finally:
             stop_all([self.controller])
 

@@ -6,6 +6,7 @@ wall receipt time), reads /diagnostics statuses, calls services and sets paramet
 """
 from __future__ import annotations
 
+import atexit
 import os
 import threading
 import time
@@ -23,8 +24,11 @@ from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.qos import QoSProfile
 from rclpy.signals import SignalHandlerOptions
 
-from support.processes import DOMAIN_VARIABLES, wait_for
+from support.processes import DOMAIN_VARIABLES
 from tank_plant.ros.names import DATA_QOS
+
+#: Seconds a client waits for its first reply before it sends the request again (:meth:`Probe.call`).
+FIRST_REPLY_WAIT = 3.0
 
 
 @dataclass
@@ -35,6 +39,11 @@ class Received:
 
 class Probe:
     """The test's own rclpy node on the domain of ``env`` (or ``domain_id``)."""
+
+    #: Probes not closed yet: a test that failed half-way may leave one, and a context still
+    #: spinning when the interpreter exits aborts it ("terminate called without an active
+    #: exception", exit 134 instead of pytest's status); they are closed at exit.
+    _open: set["Probe"] = set()
 
     def __init__(self, env: dict[str, str], name: str = "probe", domain_id: int | None = None) -> None:
         # rmw_fastrtps reads these from the process environment when the participant is made.
@@ -51,8 +60,11 @@ class Probe:
         self.callbacks: dict[str, list[Callable[[Any], None]]] = {}
         self.subscriptions: dict[str, Any] = {}
         self._clients: dict[tuple[type, str], Any] = {}
+        self._replied: set[tuple[type, str]] = set()  # the clients that have had a reply
+        self.resent: list[str] = []  # services whose first request was sent again
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
+        Probe._open.add(self)
 
     def _spin(self) -> None:
         try:
@@ -64,7 +76,13 @@ class Probe:
             if self.context.ok():
                 raise
 
+    @classmethod
+    def close_all(cls) -> None:
+        for probe in list(cls._open):
+            probe.close()
+
     def close(self) -> None:
+        Probe._open.discard(self)
         try:
             self.context.try_shutdown()
         finally:
@@ -136,16 +154,35 @@ class Probe:
     # -- services -------------------------------------------------------------------------
     def call(self, srv_type: type, name: str, request: Any, timeout: float = 10.0):
         """Call service ``name`` once it is there; the response. The client is made once per
-        service and kept (a new client would discover the service again at every call)."""
+        service and kept (a new client would discover the service again at every call).
+
+        Until a client has had its first reply, a request whose reply does not come within
+        :data:`FIRST_REPLY_WAIT` is sent again: the service is "available" as soon as the
+        client has matched it, but rmw_fastrtps drops the reply when the *service's* response
+        writer has not yet matched the client's response reader (rclpy warns "failed to send
+        response (timeout)"; ros2/rmw_fastrtps#704). The stack's Fast DDS profile lets the
+        service wait up to 1 s for that match; this covers a slower one. Once a reply has come,
+        the match exists, and a request is sent once."""
         with self.lock:
             client = self._clients.get((srv_type, name))
             if client is None:
                 client = self._clients[(srv_type, name)] = self.node.create_client(srv_type, name)
         if not client.wait_for_service(timeout_sec=timeout):
             raise AssertionError(f"service {name} not available within {timeout} s")
-        future = client.call_async(request)
-        wait_for(future.done, timeout, f"the reply of {name}", poll=0.001)
-        return future.result()
+        futures, sent = [client.call_async(request)], time.monotonic()
+        deadline = sent + timeout
+        while not any(f.done() for f in futures):
+            now = time.monotonic()
+            if now > deadline:
+                raise AssertionError(f"timed out after {timeout} s waiting for the reply of {name}"
+                                     f" (request sent {len(futures)} times)")
+            if (srv_type, name) not in self._replied and now > sent + FIRST_REPLY_WAIT:
+                futures.append(client.call_async(request))
+                sent = now
+                self.resent.append(name)
+            time.sleep(0.001)
+        self._replied.add((srv_type, name))
+        return next(f for f in futures if f.done()).result()
 
     def set_parameters(self, node: str, values: dict[str, Any], atomically: bool = False):
         """Set parameters of ``node`` through its service; returns the SetParametersResult list
@@ -168,3 +205,6 @@ def parameter_msg(name: str, value: Any) -> ParameterMsg:
     if value is None:
         return Parameter(name, Parameter.Type.NOT_SET).to_parameter_msg()
     return Parameter(name, value=value).to_parameter_msg()
+
+
+atexit.register(Probe.close_all)
