@@ -193,6 +193,14 @@ def test_read_only_parameters_rejected(node_rig, name):
     _check_unchanged_and_alive(rig, before)
 
 
+@pytest.mark.parametrize("name", list(NODES))
+def test_node_answered_every_request_and_parsed_the_stack_profile(node_rig, name):
+    """After the tests above: the node never dropped a reply, and Fast DDS read the stack's
+    profile (fastdds_discovery.xml, with its 'service' writer) without an XML error."""
+    output = node_rig(name).process.output()
+    assert "failed to send response" not in output and "XMLPARSER" not in output, output[-3000:]
+
+
 def test_running_controller_unchanged_by_rejected_parameters(ros_env, tmp_path):
     """The controller keeps solving with its horizon (N + 1 predicted levels) and its bounds
     while a stream of bad parameter sets is rejected."""
