@@ -85,10 +85,14 @@ def lockstep_wall_time(mode: str, domain: int, duration: float | None = None) ->
     of it; None: all of it), start-up included."""
     extra = [] if duration is None else ["--duration", f"{duration:g}"]
     start = time.monotonic()
-    subprocess.run([sys.executable, "-m", "tank_bringup_scripts.run", "--mode", mode, "--clock", "lockstep",
-                    "--quiet", "--domain-id", str(domain), *extra], env=_env(domain), check=True,
-                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    return time.monotonic() - start
+    done = subprocess.run([sys.executable, "-m", "tank_bringup_scripts.run", "--mode", mode, "--clock", "lockstep",
+                           "--quiet", "--domain-id", str(domain), *extra], env=_env(domain),
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    wall = time.monotonic() - start
+    if done.returncode != 0:
+        raise RuntimeError(f"run --clock lockstep --mode {mode} {' '.join(extra)} exited {done.returncode}:\n"
+                           f"{done.stdout[-3000:]}")
+    return wall
 
 
 def lockstep(mode: str, domain: int) -> dict:

@@ -101,6 +101,9 @@ class ControllerNode(Node):
 
         self.pub_flow = self.create_publisher(Float64, Topics.INLET_FLOW, DATA_QOS)
         self.pub_prediction = self.create_publisher(JointTrajectory, Topics.PREDICTED_LEVEL, DATA_QOS)
+        # One predicted_level message, refilled each sample (its points rebuilt only when the
+        # horizon changes): building N + 1 points anew took about 0.13 ms a sample at N = 10.
+        self.prediction = JointTrajectory(joint_names=["level"])
         self.pub_mode = self.create_publisher(String, Topics.CONTROLLER_MODE, LATCHED_QOS)
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, Topics.DIAGNOSTICS, DATA_QOS)
         self.sub_estimate = self.create_subscription(JointState, Topics.STATE_ESTIMATE, self._on_estimate, DATA_QOS)
@@ -356,13 +359,15 @@ class ControllerNode(Node):
                                       self, outputs, self.parameter_values["wait_for_subscribers"])})
 
     def _publish_prediction(self, decision: Decision) -> None:
-        msg = JointTrajectory()
+        """The predicted levels h_k, k = 0..N, as points at time_from_start = k*T_s."""
+        msg, levels = self.prediction, decision.solution.levels
+        if len(msg.points) != len(levels):
+            T_s_ns = RclpyDuration(seconds=self.tank.T_s).nanoseconds
+            msg.points = [JointTrajectoryPoint(time_from_start=RclpyDuration(nanoseconds=k * T_s_ns).to_msg())
+                          for k in range(len(levels))]
+        for point, level in zip(msg.points, levels):
+            point.positions = [float(level)]
         msg.header.stamp = self.get_clock().now().to_msg()
-        msg.joint_names = ["level"]
-        T_s_ns = RclpyDuration(seconds=self.tank.T_s).nanoseconds
-        for k, level in enumerate(decision.solution.levels):
-            msg.points.append(JointTrajectoryPoint(positions=[float(level)],
-                                                   time_from_start=RclpyDuration(nanoseconds=k * T_s_ns).to_msg()))
         self.pub_prediction.publish(msg)
 
     def _publish_status(self, level: bytes, message: str, values: dict) -> None:
