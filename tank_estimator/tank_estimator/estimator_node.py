@@ -84,6 +84,8 @@ class EstimatorNode(Node):
                        self.create_subscription(Float64, Topics.LEVEL, self._on_level, DATA_QOS)]
         self.create_subscription(String, Topics.CONTROLLER_MODE, self._on_mode, LATCHED_QOS)
 
+        # Wall time or sim time, fixed at start-up, as the controller's (the order of the outputs).
+        self.wall_clock = not self.get_clock().ros_time_is_active
         self.active_model = design_model("nmpc")
         self.last_good: Time | None = None  # node-clock time of the last estimate
         self._last_problem = ""
@@ -144,11 +146,15 @@ class EstimatorNode(Node):
         msg.header.stamp = self.get_clock().now().to_msg()
         fields = estimate.fields()
         msg.name, msg.position = [n for n, _ in fields], [v for _, v in fields]
-        # state_estimate last: the controller's sample (and in lockstep the next /clock)
-        # waits for it, so every message of this sample goes out before the sample ends.
+        # The controller's sample waits for state_estimate. On wall time it goes out first (the
+        # loop's latency); on sim time last, so that every message of this sample is out before
+        # the sample ends (in lockstep the next /clock follows the flow it brings about).
+        if self.wall_clock:
+            self.pub_estimate.publish(msg)
         self.pub_level.publish(Float64(data=estimate.level[self.active_model]))
         self.pub_disturbance.publish(Float64(data=estimate.disturbance[self.active_model]))
-        self.pub_estimate.publish(msg)
+        if not self.wall_clock:
+            self.pub_estimate.publish(msg)
 
     def estimate_age(self) -> float:
         if self.last_good is None:

@@ -324,11 +324,15 @@ class ControllerNode(Node):
         now = self.get_clock().now()
         age = math.inf if self.estimate_time is None else (now - self.estimate_time).nanoseconds / 1e9
         decision = self.supervisor.step(now.nanoseconds / 1e9, self.estimate, age)
-        # The plant advances on inlet_flow: everything else of this sample goes out first,
-        # so that each message of sample k is published before /clock = t_{k+1}.
+        # On wall time the flow goes out first (the loop's latency). On sim time the plant
+        # advances on inlet_flow: everything else of this sample goes out first, so that each
+        # message of sample k is published before /clock = t_{k+1}.
+        if self.wall_clock:
+            self.pub_flow.publish(Float64(data=decision.u))
         self._publish_prediction(decision)
         self._publish_decision(now, age, decision)
-        self.pub_flow.publish(Float64(data=decision.u))
+        if not self.wall_clock:
+            self.pub_flow.publish(Float64(data=decision.u))
 
     def _publish_decision(self, now: Time, age: float, decision: Decision) -> None:
         solution, sup = decision.solution, self.supervisor
