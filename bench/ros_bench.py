@@ -39,6 +39,9 @@ FLEET_DURATION = 100.0
 #: (the long one runs on at 0.4 m after the scenario's 400 s: 1000 samples, so that the
 #: spread of the start-up, about a second, moves the per-sample cost by about 1 ms at most).
 SHORT_DURATION, LONG_DURATION = 20.0, 2000.0
+#: Runs of the paper scenario per mode; its wall time is their median (one run's start-up,
+#: two thirds of it, spread over 3.1-4.2 s in the same minutes here).
+PAPER_RUNS = 3
 #: Issue 11's targets: lockstep wall time per mode [s], start-up included, and per sample [s];
 #: latency and timer jitter p99 [s]; total RSS of a fleet of FLEET_RSS_TANKS tanks [MB].
 LOCKSTEP_WALL_TARGET = 4.0
@@ -96,16 +99,18 @@ def lockstep_wall_time(mode: str, domain: int, duration: float | None = None) ->
 
 
 def lockstep(mode: str, domain: int) -> dict:
-    """The paper scenario in lockstep: its wall time [s], start-up included, and the cost
-    per sample [s] from a long run (:data:`LONG_DURATION` s of the scenario) minus a short
-    one (its first :data:`SHORT_DURATION` s), (wall_long - wall_short)/(samples_long -
-    samples_short), so that start-up and shut-down cancel."""
+    """The paper scenario in lockstep: its wall time [s], start-up included (the median of
+    :data:`PAPER_RUNS` runs, each kept in ``paper_runs_s``), and the cost per sample [s] from
+    a long run (:data:`LONG_DURATION` s of the scenario) minus a short one (its first
+    :data:`SHORT_DURATION` s), (wall_long - wall_short)/(samples_long - samples_short), so
+    that start-up and shut-down cancel."""
     T_s = load_tank_parameters().T_s
     samples = {name: int(round(duration / T_s)) for name, duration in
                (("paper", paper_scenario().duration), ("long", LONG_DURATION), ("short", SHORT_DURATION))}
-    wall = {"paper": lockstep_wall_time(mode, domain), "long": lockstep_wall_time(mode, domain, LONG_DURATION),
+    paper_runs = [lockstep_wall_time(mode, domain) for _ in range(PAPER_RUNS)]
+    wall = {"paper": float(np.median(paper_runs)), "long": lockstep_wall_time(mode, domain, LONG_DURATION),
             "short": lockstep_wall_time(mode, domain, SHORT_DURATION)}
-    return {"wall_s": wall["paper"], "samples": samples["paper"], "long_wall_s": wall["long"],
+    return {"wall_s": wall["paper"], "paper_runs_s": paper_runs, "samples": samples["paper"], "long_wall_s": wall["long"],
             "long_samples": samples["long"], "short_wall_s": wall["short"], "short_samples": samples["short"],
             "per_sample_s": (wall["long"] - wall["short"]) / (samples["long"] - samples["short"])}
 
@@ -175,16 +180,21 @@ def realtime_loop(domain: int, work: Path) -> dict:
         for key in observer.arrivals["/tank"]:
             observer.arrivals["/tank"][key].clear()
         observer.spin_for(LATENCY_DURATION)
+        window_end = time.perf_counter()
         rss_end = {n: psutil.Process(p.pid).memory_info().rss for n, p in processes.items()}
+        # the flow of a level that came just before the window's end comes just after it
+        observer.spin_for(LATENCY_SAMPLE_TIME)
     finally:
         _stop(list(processes.values()))
         observer.close()
     arrivals = observer.arrivals["/tank"]
-    latencies, missed = loop_latencies(arrivals["level"], arrivals["inlet_flow"], LATENCY_SAMPLE_TIME / 2)
-    jitter_plant = np.abs(np.diff(arrivals["level"]) - LATENCY_SAMPLE_TIME)
-    jitter_controller = np.abs(np.diff(arrivals["inlet_flow"]) - LATENCY_SAMPLE_TIME)
+    levels = [t for t in arrivals["level"] if t <= window_end]
+    latencies, missed = loop_latencies(levels, arrivals["inlet_flow"], LATENCY_SAMPLE_TIME / 2)
+    flows = [t for t in arrivals["inlet_flow"] if t <= window_end]
+    jitter_plant = np.abs(np.diff(levels) - LATENCY_SAMPLE_TIME)
+    jitter_controller = np.abs(np.diff(flows) - LATENCY_SAMPLE_TIME)
     return {
-        "sample_time_s": LATENCY_SAMPLE_TIME, "samples": len(arrivals["level"]), "missed_deadlines": missed,
+        "sample_time_s": LATENCY_SAMPLE_TIME, "samples": len(levels), "missed_deadlines": missed,
         "latency_s": _distribution(latencies), "plant_timer_jitter_s": _distribution(jitter_plant),
         "controller_timer_jitter_s": _distribution(jitter_controller),
         "rss_after_warmup_mb": {n: v / 2**20 for n, v in rss_warm.items()},
@@ -233,8 +243,9 @@ def targets(ros: dict) -> list[dict]:
         return []
     out = []
     for mode, ls in ros["lockstep"].items():
-        out += [_outcome(f"lockstep_wall[{mode}]", "paper scenario through the ROS graph in lockstep, start-up "
-                         "included", ls["wall_s"], "<=", LOCKSTEP_WALL_TARGET, "s wall", f"lockstep.{mode}.wall_s"),
+        out += [_outcome(f"lockstep_wall[{mode}]", f"paper scenario through the ROS graph in lockstep, start-up "
+                         f"included (median of {len(ls.get('paper_runs_s', [0]))} runs)", ls["wall_s"], "<=",
+                         LOCKSTEP_WALL_TARGET, "s wall", f"lockstep.{mode}.wall_s"),
                 _outcome(f"lockstep_per_sample[{mode}]", f"lockstep cost per sample: ({LONG_DURATION:g} s run - "
                          f"{SHORT_DURATION:g} s run) / samples between", ls["per_sample_s"], "<=",
                          LOCKSTEP_SAMPLE_TARGET, "s", f"lockstep.{mode}.per_sample_s")]
@@ -272,10 +283,11 @@ def markdown_lines(ros: dict) -> list[str]:
     lines = ["## ROS 2 graph", "",
              f"Lockstep paper scenario (run script, start-up included; per sample: a {LONG_DURATION:g} s run minus "
              f"a {SHORT_DURATION:g} s run, over the samples between):", "",
-             "| mode | paper scenario wall [s] | long run wall [s] | short run wall [s] | per sample [ms] |",
+             "| mode | paper scenario wall [s]: median (runs) | long run wall [s] | short run wall [s] | per sample [ms] |",
              "|---|---|---|---|---|"]
-    lines += [f"| {m} | {ls['wall_s']:.2f} | {ls['long_wall_s']:.2f} | {ls['short_wall_s']:.2f} | "
-              f"{ls['per_sample_s'] * 1e3:.2f} |" for m, ls in ros["lockstep"].items()]
+    lines += [f"| {m} | {ls['wall_s']:.2f} ({', '.join(f'{w:.2f}' for w in ls.get('paper_runs_s', [ls['wall_s']]))}) | "
+              f"{ls['long_wall_s']:.2f} | {ls['short_wall_s']:.2f} | {ls['per_sample_s'] * 1e3:.2f} |"
+              for m, ls in ros["lockstep"].items()]
     lines += ["",
               f"Real time, T_s = {rt['sample_time_s']} s, {rt['samples']} samples, {rt['missed_deadlines']} missed "
               "(no flow within T_s/2), times median / p99 / max in ms:", "",
