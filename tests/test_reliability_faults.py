@@ -9,6 +9,7 @@ in the test's domain, its children found with psutil before the fault.
 from __future__ import annotations
 
 import math
+import os
 import re
 import signal
 import subprocess
@@ -393,3 +394,28 @@ def test_recorder_killed_bag_recovered(run_factory, tmp_path):
     assert again.returncode == 0 and f"using the copy recovered before: {bag}" in again.stdout, again.stdout
     print(f"recorder killed after {len(published)}+ samples: {recovered} messages recovered, "
           f"{len(values)} true_level samples")
+
+
+def test_stop_asks_a_child_that_outlives_its_deadline_for_its_stacks_then_kills_it(tmp_path):
+    """The run script's stop policy (``Stack.stop``, no ROS): a child that ignores SIGINT gets
+    SIGUSR1 STACK_DUMP_WAIT s before the deadline (a node then writes its threads' stacks to
+    its log) and SIGKILL at the deadline; a child that stops on SIGINT is left alone."""
+    from tank_bringup_scripts.run import STACK_DUMP_WAIT, Stack
+
+    stack = Stack(tmp_path, dict(os.environ))
+    hung = stack.spawn("hung", [sys.executable, "-c",
+                                "import faulthandler, signal, sys, time\n"
+                                "signal.signal(signal.SIGINT, signal.SIG_IGN)\n"
+                                "faulthandler.register(signal.SIGUSR1, all_threads=True)\n"
+                                "print('ready', file=sys.stderr, flush=True)\n"
+                                "time.sleep(60)\n"])
+    polite = stack.spawn("polite", [sys.executable, "-c",
+                                    "import sys, time\nprint('ready', file=sys.stderr, flush=True)\ntime.sleep(60)\n"])
+    wait_for(lambda: all("ready" in c.log.read_text() for c in (hung, polite)), 30, "both children")
+    start = time.monotonic()
+    Stack.stop([hung, polite], start + 1.0)
+    elapsed = time.monotonic() - start
+    assert hung.killed and hung.process.returncode == -signal.SIGKILL
+    assert not polite.killed and polite.process.returncode == -signal.SIGINT
+    assert "most recent call first" in hung.log.read_text(), hung.log.read_text()
+    assert 1.0 - STACK_DUMP_WAIT <= elapsed < 1.5, elapsed

@@ -38,6 +38,10 @@ CLOCK_MODES = ("lockstep", "realtime", "accelerated")
 #: RECORDER_STOP_TIME of them are the recorder's alone, to drain and finalize the bag.
 STOP_TIMEOUT = 4.5
 RECORDER_STOP_TIME = 1.5
+#: A child still running at its stop deadline first gets SIGUSR1 (a node then writes the
+#: stacks of its threads to its log, see tank_plant.ros.runner), this many wall seconds before
+#: the deadline, then SIGKILL.
+STACK_DUMP_WAIT = 0.2
 #: Wall seconds between two looks at the stopping children.
 STOP_POLL = 0.02
 DEFAULT_DOMAIN_ID = 42
@@ -76,6 +80,7 @@ class Child:
     process: subprocess.Popen
     log: Path
     stopping: bool = False
+    killed: bool = False  # SIGKILL after it outlived its stop deadline
     lines: list[str] = field(default_factory=list)
 
     def tail(self, n: int = 15) -> str:
@@ -123,18 +128,25 @@ class Stack:
 
     @staticmethod
     def stop(children: list[Child], deadline: float, idle: Callable[[float], None] = time.sleep) -> None:
-        """SIGINT to every child at once; SIGKILL to those still running at ``deadline``.
-        While they stop, ``idle(seconds)`` runs (the run script's own node spins, so that it
-        acknowledges what they publish last: a node waits for its acknowledgements)."""
+        """SIGINT to every child at once; SIGKILL to those still running at ``deadline``, each
+        asked for its threads' stacks (SIGUSR1) STACK_DUMP_WAIT s before. While they stop,
+        ``idle(seconds)`` runs (the run script's own node spins, so that it acknowledges what
+        they publish last: a node waits for its acknowledgements)."""
         for child in children:
             child.stopping = True
             if child.process.poll() is None:
                 child.process.send_signal(signal.SIGINT)
-        while any(c.process.poll() is None for c in children) and time.monotonic() < deadline:
+        running = lambda: [c for c in children if c.process.poll() is None]  # noqa: E731
+        while running() and time.monotonic() < deadline - STACK_DUMP_WAIT:
             idle(STOP_POLL)
+        for child in running():
+            child.killed = True
+            child.process.send_signal(signal.SIGUSR1)
+        while running() and time.monotonic() < deadline:
+            idle(STOP_POLL)
+        for child in running():
+            child.process.kill()
         for child in children:
-            if child.process.poll() is None:
-                child.process.kill()
             child.process.wait()
 
     def stop_all(self, idle: Callable[[float], None] = time.sleep) -> None:
@@ -314,7 +326,10 @@ def main(argv: list[str] | None = None) -> int:
             signal.signal(s, handler)
     unclean = [c for c in stack.children if c.process.returncode not in (0, -signal.SIGINT, 130)]
     if unclean and code == 0:
-        print("run failed: " + "; ".join(f"{c.name} exited with {c.process.returncode}" for c in unclean), file=sys.stderr)
+        print("run failed: " + "; ".join(
+            f"{c.name} exited with {c.process.returncode}" + (
+                f" (killed: still running {STOP_TIMEOUT:g} s after the stop began; its threads' stacks end "
+                f"its log {c.log})" if c.killed else "") for c in unclean), file=sys.stderr)
         code = 1
     print(f"node logs: {workdir}", file=sys.stderr, flush=True)
     if args.bag:

@@ -11,7 +11,9 @@ the block quietly. :func:`spin_until` spins the node until a condition holds.
 """
 from __future__ import annotations
 
+import faulthandler
 import gc
+import signal
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 
@@ -27,6 +29,7 @@ SPIN_PERIOD = 0.02
 def script_node(name: str, namespace: str | None = None, args: Sequence[str] | None = None) -> Iterator[Node]:
     """rclpy up (with ``args``, e.g. ``--ros-args -p ...``) and a node ``name`` in
     ``namespace``; the node destroyed and rclpy shut down after the block."""
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # as run_nodes: stacks before a SIGKILL
     rclpy.init(args=None if args is None else list(args))
     node = Node(name, namespace=namespace)
     try:

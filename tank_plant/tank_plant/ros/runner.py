@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import gc
 import signal
 import sys
@@ -19,6 +20,8 @@ from rclpy.utilities import remove_ros_args
 
 #: On a signal, how long all publishers together wait for their acknowledgements [s].
 ACK_WAIT = 0.5
+#: How long the executor's shutdown waits for a callback in progress [s].
+EXECUTOR_SHUTDOWN_WAIT = 0.5
 
 
 def _wait_for_acks(nodes: list[Node]) -> None:
@@ -101,6 +104,9 @@ def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = 
     file, a missing security enclave) prints why and the function returns 2."""
     factories = list(factories)
     executor_class = executor_option(args) if executor_class is None else executor_class
+    # A node that does not stop: the run script sends SIGUSR1 before SIGKILL, and the stacks of
+    # every thread go to stderr (the node's log), Python's even when C code holds the thread.
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:  # noqa: BLE001 - e.g. an unreadable --params-file
@@ -117,6 +123,7 @@ def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = 
 
     catch_signals()
     nodes: list[Node] = []
+    executor: Executor | None = None
     code = 0
     try:
         for factory in factories:
@@ -143,6 +150,10 @@ def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = 
         else:
             raise
     finally:
+        # rclpy's order: the executor lets go of the nodes (the EventsExecutor also stops its
+        # timer thread and its middleware callbacks), then the nodes go, then the context.
+        if executor is not None:
+            executor.shutdown(timeout_sec=EXECUTOR_SHUTDOWN_WAIT)
         for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown()
