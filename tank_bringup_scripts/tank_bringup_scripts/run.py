@@ -328,8 +328,8 @@ def main(argv: list[str] | None = None) -> int:
     if unclean and code == 0:
         print("run failed: " + "; ".join(
             f"{c.name} exited with {c.process.returncode}" + (
-                f" (killed: still running {STOP_TIMEOUT:g} s after the stop began; its threads' stacks end "
-                f"its log {c.log})" if c.killed else "") for c in unclean), file=sys.stderr)
+                f" (killed: still running at its stop deadline, {STOP_TIMEOUT:g} s at most after SIGINT; its "
+                f"threads' stacks end its log {c.log})" if c.killed else "") for c in unclean), file=sys.stderr)
         code = 1
     print(f"node logs: {workdir}", file=sys.stderr, flush=True)
     if args.bag:
