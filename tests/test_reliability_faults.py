@@ -409,8 +409,13 @@ def test_stop_asks_a_child_that_outlives_its_deadline_for_its_stacks_then_kills_
                                 "faulthandler.register(signal.SIGUSR1, all_threads=True)\n"
                                 "print('ready', file=sys.stderr, flush=True)\n"
                                 "time.sleep(60)\n"])
+    # Python leaves SIGINT ignored if its parent ignored it (a background job of a shell): the
+    # polite child stops on SIGINT whatever it inherited.
     polite = stack.spawn("polite", [sys.executable, "-c",
-                                    "import sys, time\nprint('ready', file=sys.stderr, flush=True)\ntime.sleep(60)\n"])
+                                    "import signal, sys, time\n"
+                                    "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
+                                    "print('ready', file=sys.stderr, flush=True)\n"
+                                    "time.sleep(60)\n"])
     wait_for(lambda: all("ready" in c.log.read_text() for c in (hung, polite)), 30, "both children")
     start = time.monotonic()
     Stack.stop([hung, polite], start + 1.0)
