@@ -61,7 +61,6 @@ class Probe:
         self.subscriptions: dict[str, Any] = {}
         self._clients: dict[tuple[type, str], Any] = {}
         self._replied: set[tuple[type, str]] = set()  # the clients that have had a reply
-        self.resent: list[str] = []  # services whose first request was sent again
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
         Probe._open.add(self)
@@ -179,7 +178,6 @@ class Probe:
             if (srv_type, name) not in self._replied and now > sent + FIRST_REPLY_WAIT:
                 futures.append(client.call_async(request))
                 sent = now
-                self.resent.append(name)
             time.sleep(0.001)
         self._replied.add((srv_type, name))
         return next(f for f in futures if f.done()).result()
