@@ -136,15 +136,17 @@ class Stack:
             child.stopping = True
             if child.process.poll() is None:
                 child.process.send_signal(signal.SIGINT)
-        running = lambda: [c for c in children if c.process.poll() is None]  # noqa: E731
+        def running() -> list[Child]:
+            return [c for c in children if c.process.poll() is None]
+
         while running() and time.monotonic() < deadline - STACK_DUMP_WAIT:
             idle(STOP_POLL)
         for child in running():
-            child.killed = True
             child.process.send_signal(signal.SIGUSR1)
         while running() and time.monotonic() < deadline:
             idle(STOP_POLL)
         for child in running():
+            child.killed = True
             child.process.kill()
         for child in children:
             child.process.wait()
