@@ -1,6 +1,6 @@
 # Tank MPC stack - developer / CI entry points.
 #   make setup   create $(VENV) and install pinned deps + the 4 packages (editable)
-#   make test    run the pytest suite (exit code 5 "no tests collected" is a failure)
+#   make test    run the pytest suite: real-time tests, the others beside them under SCHED_IDLE
 #   make run     run the paper scenario (writes results/); extra args: make run ARGS="..."
 #   make colcon  colcon build of the 4 ament_python packages into build/ and install/
 #   make bench   run the benchmark (bench/)
@@ -37,10 +37,10 @@ setup: $(STAMP)
 run: setup
 	$(PY) -m tank_bringup_scripts.main_job $(ARGS)
 
+# Two pytest sessions at once (tests/support/suite.py): the `realtime` tests at normal priority,
+# the others beside them under SCHED_IDLE. No test collected at all is a failure.
 test: setup
-	@rc=0; $(PY) -m pytest -q tests $(PYTEST_ARGS) || rc=$$?; \
-	if [ $$rc -eq 5 ]; then echo "ERROR: pytest collected no tests" >&2; exit 1; fi; \
-	exit $$rc
+	$(PY) tests/support/suite.py $(PYTEST_ARGS)
 
 colcon: setup
 	$(PY) -m colcon build --base-paths $(PACKAGES) --build-base build --install-base install

@@ -48,6 +48,7 @@ def stack_factory(ros_env, tmp_path):
 
 # -- single nodes ------------------------------------------------------------------------------
 
+@pytest.mark.realtime
 def test_estimator_killed_and_restarted(stack_factory):
     """SIGKILL of the estimator while the tank fills towards 1.2 m: the controller keeps
     commanding every sample, goes ERROR 'estimate stale' (after estimate_timeout of plant
@@ -82,8 +83,9 @@ def test_estimator_killed_and_restarted(stack_factory):
     first = next(i for i, s in enumerate(samples) if s["level"] == ERROR)
     end = next((i for i in range(first, len(samples)) if samples[i]["level"] != ERROR), len(samples))
     stale = samples[first:end]
-    assert len(stale) >= 6 and all(s["message"] == "safe input: estimate stale" for s in stale), \
-        [(s["level"], s["message"]) for s in samples[first - 3:end + 1]]
+    assert len(stale) >= 6 and all(s["message"] == "safe input: estimate stale" for s in stale), "; ".join(
+        f"t={s['t_s']} {s['level']} {s['message']} age={s['estimate_age_s']} wall={s['wall'] - t_kill:.2f}"
+        for s in samples[max(first - 3, 0):end + 2]) + f"; restart at {t_restart - t_kill:.2f} s after the kill"
     assert samples[first]["wall"] > t_kill and end < len(samples), "stale before the kill, or never recovered"
     held = first
     while held > 0 and age[held - 1] > 0.5 * T_S:  # samples solved with the last estimate before it went stale
@@ -102,6 +104,7 @@ def test_estimator_killed_and_restarted(stack_factory):
           f"from sample {back_at - 10}")
 
 
+@pytest.mark.realtime
 def test_controller_killed_plant_goes_failsafe(stack_factory):
     """SIGKILL of the controller while the tank fills at q_max with an inflow disturbance of
     0.03 m^3/s (held, that flow would overflow the tank): the plant holds the last command

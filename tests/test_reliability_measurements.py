@@ -27,7 +27,7 @@ from support.probe import Probe
 from support.processes import SUPPORT, NodeProcess, ros_environment, start_node, stop_all, wait_for
 from tank_plant.ros.names import LATCHED_QOS
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros, pytest.mark.realtime]
 
 T_S = 0.2  # the sample time of this test's nodes and fake plant [s]
 STALE = 0.8  # = 4 samples

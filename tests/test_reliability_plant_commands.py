@@ -17,7 +17,7 @@ from support.limits import H_MAX, Q_MAX, Q_MIN, T_S, WARN
 from support.probe import Probe
 from support.processes import start_node, stop_all, wait_for
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros, pytest.mark.realtime]
 
 SKIP = object()  # no command for this sample
 #: lockstep.step_timeout [wall s]: how long the plant waits for the test's answer to a sample.

@@ -24,7 +24,7 @@ from support.probe import Probe
 from support.processes import ros_environment, start_node, stop_all, wait_for
 from tank_plant.ros.names import LATCHED_QOS
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros, pytest.mark.realtime]
 
 T_S = 0.2  # the controller's sample time in these tests [s]
 GOOD = 0.6

@@ -51,6 +51,7 @@ def test_lockstep_bag_logs_every_sample_at_t_k(lockstep_runs, mode):
     print(f"lockstep: {checked} per-sample messages and statuses at t_k exactly ({samples} samples)")
 
 
+@pytest.mark.realtime
 def test_realtime_bag_logs_each_message_at_its_publish_time(ros_env, tmp_path):
     """Wall time: log time = publish time = the DDS source timestamp that a subscriber of our own
     sees; each sample's inlet_flow is logged after the plant's sample t_k (the publish time of its

@@ -16,7 +16,7 @@ from support.stacks import start_composed
 from tank_bringup_scripts.closed_loop import ClosedLoopResult
 from tank_bringup_scripts.scenario import paper_scenario
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros, pytest.mark.realtime]
 
 REALTIME_T_S = 0.5  # the real-time test's sample time [s], shorter than tank.yaml's
 WINDOW = 10 * REALTIME_T_S  # wall seconds: 10 samples

@@ -19,7 +19,7 @@ from support.probe import Probe
 from support.processes import SUPPORT, NodeProcess, stop_all, wait_for
 from support.stacks import start_stack
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros, pytest.mark.realtime]
 
 NS = "/tank"
 DEADLINE = T_S / 2  # [s] from a sample's level to its flow
@@ -37,6 +37,14 @@ def latencies(probe: Probe, since: float, until: float) -> list[float | None]:
         after = [f for f in flows if t <= f < t_next]
         out.append(after[0] - t if after else None)
     return out
+
+
+def timeline(probe: Probe, since: float, until: float) -> str:
+    """The receipt times [s from ``since``] of the levels and the flows in [since - T_s, until + T_s),
+    for the message of a failed assertion."""
+    def times(topic):
+        return [round(r.wall - since, 3) for r in probe.received(f"{NS}/{topic}") if since - T_S <= r.wall < until + T_S]
+    return f"levels at {times('level')}, flows at {times('inlet_flow')}"
 
 
 def realtime_stack(env, logdir, controller=None):
@@ -72,12 +80,13 @@ def test_horizon_400_every_flow_on_time(ros_env, tmp_path):
         wait_for(lambda: time.monotonic() > start + 6 * T_S + 0.5, 6 * T_S + 10, "six more samples")
         assert all(p.alive() for p in stack), [p.output()[-2000:] for p in stack if not p.alive()]
         delays = latencies(probe, start, start + 6 * T_S)
+        seen = timeline(probe, start, start + 6 * T_S)
         statuses = controller_statuses(probe)
     finally:
         probe.close()
         stop_all(stack)
     print(f"N = 400: level-to-flow delays {[None if d is None else round(d * 1e3, 1) for d in delays]} ms")
-    assert len(delays) >= 5 and all(d is not None and d <= DEADLINE for d in delays), delays
+    assert len(delays) >= 5 and all(d is not None and d <= DEADLINE for d in delays), f"{delays}; {seen}"
     assert statuses and all(s["solver_status"].startswith("fatrop") for s in statuses[-5:]), statuses[-5:]
     assert all(s["status"] == "optimal" for s in statuses[-5:]), statuses[-5:]
 
@@ -95,6 +104,7 @@ def test_flood_of_references_every_flow_on_time(ros_env, tmp_path):
         end = time.monotonic()
         assert all(p.alive() for p in stack), [p.output()[-2000:] for p in stack if not p.alive()]
         delays = latencies(probe, start, end)
+        seen = timeline(probe, start, end)
         flows = [m.data for m in probe.messages(f"{NS}/inlet_flow")]
         statuses = probe.statuses(f"{NS}/controller")
     finally:
@@ -108,7 +118,8 @@ def test_flood_of_references_every_flow_on_time(ros_env, tmp_path):
           f"delays {[None if d is None else round(d * 1e3, 1) for d in delays]} ms")
     # at least half the rate asked for (the flooder shares 2 cores with the stack)
     assert sent >= 0.5 * FLOOD_RATE * FLOOD_SECONDS, "the flood was not a flood: the test tests nothing"
-    assert len(delays) >= FLOOD_SECONDS / T_S - 1 and all(d is not None and d <= DEADLINE for d in delays), delays
+    assert len(delays) >= FLOOD_SECONDS / T_S - 1 and all(d is not None and d <= DEADLINE for d in delays), \
+        f"{delays}; {seen}"
     assert all(Q_MIN <= u <= Q_MAX for u in flows)
     # the trajectory never took effect (refused unread: more than 10 000 points), and the bad
     # setpoints were counted; the log's rejections are throttled to one a second, so the

@@ -5,7 +5,7 @@ another and the controllers on the third.
 
 On time: a flow on /tankN/inlet_flow received within T_s/2 after the sample's level on
 /tankN/level, for every level in a window of WINDOW seconds of steady running; a level
-that never came (a gap of more than 1.5 T_s) is a missed sample too.
+that never came is a missed sample too (the fleet's own rule, ``fleet.judge_window``).
 
 The two fleets run at the same time (a module fixture), each in its own ROS domain with its
 own subscriber and its own window; each test judges its fleet's records.
@@ -26,7 +26,7 @@ from support.limits import Q_MAX, Q_MIN, T_S
 from support.netns import Hosts, cannot_make_netns
 from support.processes import Echo, NodeProcess, ros_environment, stop_all, wait_for
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros, pytest.mark.realtime]
 
 WINDOW = 12.0  # wall seconds of steady running that are judged
 WARMUP = 2.0  # wall seconds from every tank's first flow to the window
@@ -59,17 +59,22 @@ def _flowing(echo: Echo, tanks: int) -> bool:
 
 
 def _judge(echo: Echo, tanks: int, start: float, end: float) -> dict[int, list[str]]:
-    """Per tank, what went wrong in [start, end): levels without a flow within T_s/2 after
-    them, gaps between levels, fewer levels than samples in the window, flows out of bounds."""
+    """Per tank, what went wrong in [start, end), judged by the fleet's own rule
+    (:func:`tank_bringup_scripts.fleet.judge_window`: a level without a flow within T_s/2
+    after it, a level that never came), and flows out of bounds. Each missed sample is
+    reported with the receipt times of the levels and flows around it."""
+    from tank_bringup_scripts.fleet import TankTiming, judge_window
+
     problems = {}
     for k in range(1, tanks + 1):
-        levels = [t for t, _ in _receipts(echo, k, "level") if start <= t < end]
+        levels = [t for t, _ in _receipts(echo, k, "level")]
         flows = _receipts(echo, k, "inlet_flow")
-        found = [f"no flow within T_s/2 of the level at {t - start:.2f} s" for t in levels
-                 if not any(t < f <= t + T_S / 2 for f, _ in flows)]
-        found += [f"gap of {b - a:.2f} s between levels" for a, b in zip(levels, levels[1:]) if b - a > 1.5 * T_S]
-        if len(levels) < int(WINDOW / T_S):
-            found.append(f"{len(levels)} levels in {WINDOW} s")
+        result = judge_window(TankTiming(levels, [t for t, _ in flows]), start, end, T_S)
+        found = []
+        for at, what in result.missed:
+            near = start + at
+            found.append(f"{what} at {at:.2f} s (levels at {[round(t - start, 3) for t in levels if abs(t - near) < 2 * T_S]}, "
+                         f"flows at {[round(t - start, 3) for t, _ in flows if abs(t - near) < 2 * T_S]} s)")
         found += [f"flow {u} out of bounds" for _, u in flows if not Q_MIN <= u <= Q_MAX]
         if found:
             problems[k] = found

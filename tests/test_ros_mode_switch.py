@@ -18,7 +18,7 @@ from support.probe import Probe
 from support.processes import stop_all, wait_for
 from support.stacks import start_stack
 
-pytestmark = [pytest.mark.ros, pytest.mark.filterwarnings("ignore::DeprecationWarning")]
+pytestmark = [pytest.mark.ros, pytest.mark.realtime, pytest.mark.filterwarnings("ignore::DeprecationWarning")]
 
 SETPOINT = 1.0  # from the steady state at h_L: a ramp up, saturation, then the flow comes down
 

@@ -14,7 +14,7 @@ from support.probe import Probe
 from tank_plant.plant_node import WAITING_LOG_PERIOD
 from support.processes import NodeProcess, start_node, wait_for
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros, pytest.mark.realtime]
 
 FAST = {"sample_time": 0.2}  # s: a fast real-time loop, so the test takes seconds
 #: The plant's WARN while it waits for its first command; group 1: its log stamp [s].

@@ -35,6 +35,7 @@ def values(record):
     return {s["name"]: {kv["key"]: kv["value"] for kv in s["values"]} for s in record["data"]["status"]}
 
 
+@pytest.mark.realtime
 def test_topics_types_units_and_sample_clock(ros_env, tmp_path, stop_at_teardown):
     topics = [expand_topic_name(t, "probe", "/tank") for t in TYPES if not t.startswith("/")] + ["/diagnostics", "/clock"]
     topics.remove("/tank/setpoint")  # the paper reference is a trajectory: no setpoint publisher
@@ -126,6 +127,7 @@ def test_topics_types_units_and_sample_clock(ros_env, tmp_path, stop_at_teardown
         assert intervals == list(range(intervals[0], intervals[0] + len(intervals))), (name, times)
         assert max(late) < 1.0, (name, times)
 
+@pytest.mark.realtime
 def test_namespaces_do_not_cross_talk(ros_env, tmp_path, stop_at_teardown):
     """A second tank in /tank2 (real-time plant, constant setpoint 0.8 m) in the same domain
     as /tank (accelerated plant, the paper's reference)."""

@@ -19,7 +19,7 @@ from support.processes import REPO, SUPPORT, NodeProcess, start_node, stop_all, 
 from support.stacks import start_stack
 from tank_plant.ros.names import DATA_QOS
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros, pytest.mark.realtime]
 
 NS = "/tank"
 REPEATS = 20

@@ -50,20 +50,65 @@ _held: dict[int, object] = {}  # domain id -> the open lock file that reserves i
 def next_domain_id() -> int:
     """A ROS domain for one test: 1..100, different for consecutive tests of a run and
     never one that another test session on this machine holds (a lock file per domain,
-    kept for the life of this process)."""
+    kept for the life of this process); cleared of the shared-memory files its earlier
+    nodes left (:func:`clear_stale_shared_memory`)."""
     for _ in range(400):
         domain = 1 + next(_domains) % 100
-        if domain in _held:
-            return domain
-        handle = open(Path(tempfile.gettempdir()) / f"tank_mpc_ros_domain_{domain}.lock", "w")
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            handle.close()
-            continue
-        _held[domain] = handle
+        if domain not in _held:
+            handle = open(Path(tempfile.gettempdir()) / f"tank_mpc_ros_domain_{domain}.lock", "w")
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                handle.close()
+                continue
+            _held[domain] = handle
+        clear_stale_shared_memory(domain)
         return domain
     raise RuntimeError("no free ROS domain: other test sessions hold them all")
+
+
+#: Fast DDS's port mapping (RTPS): the ports of domain d are PORT_BASE + DOMAIN_GAIN * d + [0, DOMAIN_GAIN).
+PORT_BASE, DOMAIN_GAIN = 7400, 250
+SHM = Path("/dev/shm")
+
+
+def _shm_in_use() -> set[str]:
+    """The names of the /dev/shm files that a live process maps or holds open."""
+    used = set()
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            used.update(line.rsplit("/", 1)[-1].strip() for line in (proc / "maps").read_text().splitlines()
+                        if " /dev/shm/" in line)
+            for fd in (proc / "fd").iterdir():
+                target = os.readlink(fd)
+                if target.startswith("/dev/shm/"):
+                    used.add(target[len("/dev/shm/"):])
+        except OSError:  # gone meanwhile, or not ours to read
+            continue
+    return used
+
+
+def clear_stale_shared_memory(domain: int) -> list[str]:
+    """Remove the files of the domain's Fast DDS shared-memory ports (``fastrtps_portP``, its
+    ``_el`` lock, its ``sem.fastrtps_portP_mutex``) that no live process uses; returns their
+    names. A node killed with SIGKILL leaves them behind, its port's interprocess mutex
+    sometimes locked; a later node of the same domain that got the same port then hung
+    pushing to it (seen: the reference publisher in ``destroy_node``, 4.5 s after SIGINT,
+    SIGKILLed by the run script). Fast DDS makes the files again for the next participant."""
+    ports = range(PORT_BASE + DOMAIN_GAIN * domain, PORT_BASE + DOMAIN_GAIN * (domain + 1))
+    stale = [name for port in ports for name in (f"fastrtps_port{port}", f"fastrtps_port{port}_el",
+                                                  f"sem.fastrtps_port{port}_mutex") if (SHM / name).exists()]
+    if not stale:
+        return []
+    used = _shm_in_use()
+    removed = []
+    for name in stale:
+        if name not in used:
+            (SHM / name).unlink(missing_ok=True)
+            removed.append(name)
+    return removed
 
 
 def ros_environment(domain_id: int | None = None) -> dict[str, str]:
