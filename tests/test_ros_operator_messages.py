@@ -60,5 +60,36 @@ def test_realtime_progress_one_line_per_sample_in_sim_time(ros_env, tmp_path):
     times = [float(re.match(r"\s*t =\s*([0-9.]+) /", line).group(1)) for line in lines]
     # one line per sample from the first the run script sees (the real-time plant runs from its
     # own start on), none skipped or repeated; sim time t_k, not the wall clock
-    assert len(times) >= 5 and all(abs((b - a) - 0.2) < 1e-6 for a, b in zip(times, times[1:])), times
-    assert all(abs(t / 0.2 - round(t / 0.2)) < 1e-6 for t in times) and times[-1] < 4.0, times
+    assert len(times) >= 5 and all(abs((b - a) - 0.2) < 1e-6 for a, b in zip(times, times[1:])), f"{times}"
+    assert all(abs(t / 0.2 - round(t / 0.2)) < 1e-6 for t in times) and times[-1] < 4.0, f"{times}"
+
+
+@pytest.mark.parametrize("plant_first", [True, False], ids=["plant_status_first", "controller_status_first"])
+def test_progress_pairs_each_sample_whichever_status_comes_first(ros_env, monkeypatch, plant_first):
+    """The run script's monitor makes one line per sample from the plant's status (t_k, level)
+    and the controller's (its flow), in whichever order the two arrive: on a busy machine the
+    controller's status of a sample came before the plant's and the sample had no line."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    from support.processes import DOMAIN_VARIABLES
+    from tank_bringup_scripts.monitor import Monitor
+
+    for name in DOMAIN_VARIABLES:
+        monkeypatch.setenv(name, ros_env[name])
+
+    def status(name, **values):
+        return DiagnosticArray(status=[DiagnosticStatus(name=name, values=[KeyValue(key=k, value=str(v))
+                                                                           for k, v in values.items()])])
+
+    monitor = Monitor("/tank", quiet=True)
+    try:
+        for k in range(4):
+            plant = status("/tank/plant", sim_time_s=0.2 * k, level_m=0.5 + k)
+            controller = status("/tank/controller", t_s=100.0 + k, inlet_flow_m3s=0.01 * k)
+            for msg in (plant, controller) if plant_first else (controller, plant):
+                monitor._on_diagnostics(msg)
+            monitor._on_diagnostics(status("/tank/controller", inlet_flow_m3s=1.0))  # not a sample's status
+    finally:
+        monitor.close()
+    assert [(round(s.t, 6), s.level, s.flow) for s in monitor.samples] == \
+        [(round(0.2 * k, 6), 0.5 + k, 0.01 * k) for k in range(4)]

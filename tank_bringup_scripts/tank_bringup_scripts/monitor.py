@@ -48,6 +48,7 @@ class Monitor:
         self.estimator_connected = False
         self.plant = expand_topic_name("plant", "probe", namespace)
         self.plant_sample: tuple[float, float] | None = None  # (sim time [s], true level [m]) of the latest sample
+        self.pending_flow: float | None = None  # the controller's flow of a sample not yet in self.samples
         self.samples: list[ProgressLine] = []  # one per sample the controller has solved
         self.diagnostics = self.node.create_subscription(DiagnosticArray, Topics.DIAGNOSTICS, self._on_diagnostics,
                                                          DATA_QOS)
@@ -62,15 +63,26 @@ class Monitor:
                 if (values.get("estimate_connected") == "True" and values.get("outputs_connected") == "True"
                         or "t_s" in values):
                     self.controller_connected = True
-                if "t_s" in values and self.plant_sample is not None:
-                    t, level = self.plant_sample
-                    if not self.samples or self.samples[-1].t != t:
-                        self.samples.append(ProgressLine(t, level, float(values["inlet_flow_m3s"])))
+                if "t_s" in values:
+                    self.pending_flow = float(values["inlet_flow_m3s"])
+                    self._add_sample()
             elif (status.name == self.estimator and values.get("inputs_connected") == "True"
                   and values.get("outputs_connected") == "True"):
                 self.estimator_connected = True
             elif status.name == self.plant and "sim_time_s" in values:
                 self.plant_sample = (float(values["sim_time_s"]), float(values["level_m"]))
+                self._add_sample()
+
+    def _add_sample(self) -> None:
+        """A progress line once both statuses of a sample are in, in either order: the plant's
+        (t_k, its level) and the controller's (the flow it chose); each sample once. On a busy
+        machine the controller's status of sample k can arrive before the plant's own."""
+        if self.plant_sample is None or self.pending_flow is None:
+            return
+        t, level = self.plant_sample
+        if not self.samples or self.samples[-1].t != t:
+            self.samples.append(ProgressLine(t, level, self.pending_flow))
+            self.pending_flow = None
 
     @property
     def stack_ready(self) -> bool:
