@@ -182,6 +182,28 @@ def test_stale_estimate_moves_rate_limited_to_the_flow_that_holds_the_reference(
     assert sup.step(8 * T_S, estimate(0.5, flow=u_prev), age=TIMEOUT).severity == OK
 
 
+def test_an_estimate_measured_before_the_last_input_is_rate_limited_from_that_input():
+    """u_{-1} is the estimate's applied flow when its measurement came after the last
+    published input (or its time is not known), else that input: an estimator that works
+    through a backlog delivers estimates with an older applied flow, and a step from it
+    broke the rate limit against the valve (0.08 -> 0.10 in the burst test)."""
+    up = [Q_MAX] * N  # a controller that always wants the most: every move at the rate limit
+    sup = supervisor("nmpc", nmpc=Scripted([up] * 6))
+    d = sup.step(0.0, estimate(0.6, flow=0.08), measured_at=-0.001)
+    assert (d.u_prev, d.u) == (0.08, clip(Q_MAX, 0.08))
+    last = d.u
+    # measured before the last input's sample (at t = 0): its applied flow 0.07 is older than it
+    d = sup.step(T_S, estimate(0.6, flow=0.07), measured_at=0.0)
+    assert (d.u_prev, d.u) == (last, clip(Q_MAX, last))
+    # measured after it: its applied flow is what the valve did since (here not the input)
+    d = sup.step(2 * T_S, estimate(0.6, flow=0.05), measured_at=T_S + 0.001)
+    assert (d.u_prev, d.u) == (0.05, clip(Q_MAX, 0.05))
+    # no measurement time (the offline loop): the applied flow
+    d = sup.step(3 * T_S, estimate(0.6, flow=0.04))
+    assert (d.u_prev, d.u) == (0.04, clip(Q_MAX, 0.04))
+    assert all(c[1] == u for c, u in zip(sup.controllers["nmpc"].calls, (0.08, last, 0.05, 0.04)))
+
+
 def test_stale_estimate_going_down_stops_at_the_input_bound():
     sup = supervisor("lmpc", reference=0.1)
     target = TANK.k_v * math.sqrt(0.1) - 0.05  # < q_min: the linear model's d for the lmpc

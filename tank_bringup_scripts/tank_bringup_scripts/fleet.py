@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import argparse
 import bisect
-import inspect
 import json
 import math
 import os
@@ -53,6 +52,7 @@ from pathlib import Path
 
 from tank_bringup_scripts.run import DEFAULT_DOMAIN_ID, Stack, stack_environment
 from tank_plant.modes import MODES
+from tank_plant.ros.delivery import WithMessageInfo
 
 #: Node kinds by the names ``--nodes`` takes.
 NODE_GROUPS = {
@@ -231,23 +231,14 @@ def judge_window(timing: TankTiming, start: float, end: float, T_s: float) -> Wi
     return WindowResult(len(inside) + len(never), latencies, sorted(missed))
 
 
-class ReceptionTimes:
+def reception_times(times: list[float]) -> WithMessageInfo:
     """A subscription callback that appends the message's reception time [s, system clock] to
     ``times``: the time the DDS reader stamped in the message info (else the present time), so
-    that the watcher's own executor does not blur the latencies. Declared as taking the message
-    info; rclpy's wait-set executors pass (msg, info), the EventsExecutor of rclpy 7.1 (Jazzy)
-    the pair as one tuple: both are accepted."""
-
-    __signature__ = inspect.Signature([inspect.Parameter(name, inspect.Parameter.POSITIONAL_ONLY)
-                                       for name in ("msg", "message_info")])
-
-    def __init__(self, times: list[float]) -> None:
-        self.times = times
-
-    def __call__(self, *delivery) -> None:
-        _, message_info = delivery if len(delivery) == 2 else delivery[0]
-        received = message_info.get("received_timestamp") or 0
-        self.times.append(received / 1e9 if received > 0 else time.time())
+    that the watcher's own executor does not blur the latencies."""
+    def received(_msg, message_info) -> None:
+        stamp = message_info.get("received_timestamp") or 0
+        times.append(stamp / 1e9 if stamp > 0 else time.time())
+    return WithMessageInfo(received)
 
 
 class Watcher:
@@ -272,7 +263,7 @@ class Watcher:
         self.timing = {tank: TankTiming() for tank in range(1, tanks + 1)}
         for tank, timing in self.timing.items():
             for topic, times in ((Topics.LEVEL, timing.levels), (Topics.INLET_FLOW, timing.flows)):
-                self.node.create_subscription(Float64, f"{namespace(tank)}/{topic}", ReceptionTimes(times), DATA_QOS)
+                self.node.create_subscription(Float64, f"{namespace(tank)}/{topic}", reception_times(times), DATA_QOS)
 
     def spin(self, seconds: float) -> None:
         end = time.monotonic() + seconds

@@ -6,7 +6,8 @@ which the plant publishes just before each ``level``; a measurement waits for it
 at most ``input_wait`` wall seconds), then correct with the measured level.
 Publishes ``state_estimate`` (sensor_msgs/JointState, positions named
 ``nonlinear.level`` [m], ``nonlinear.disturbance`` [m^3/s], ``linear.level``,
-``linear.disturbance``, ``applied_inlet_flow`` [m^3/s]) and, for the design model
+``linear.disturbance``, ``applied_inlet_flow`` [m^3/s]; header.stamp: when the level it
+was corrected with was measured) and, for the design model
 of the controller's active mode (``controller_mode``), ``level_estimate`` and
 ``disturbance_estimate`` (std_msgs/Float64).
 
@@ -40,6 +41,7 @@ from tank_plant.modes import design_model
 from tank_plant.params import package_config, read_parameter_files
 from tank_plant.ros.diagnostics import STARTUP_STATUS_PERIOD, STATUS_PERIOD, diagnostic_array, diagnostic_status
 from tank_plant.ros.graph import publishers_matched, subscribed_by
+from tank_plant.ros.delivery import WithMessageInfo
 from tank_plant.ros.names import DATA_QOS, DEFAULT_NAMESPACE, LATCHED_QOS, Topics
 from tank_plant.ros.parameters import accepted, declare_parameters, declare_tank_parameters, rejected
 from tank_plant.table import Setting
@@ -81,13 +83,15 @@ class EstimatorNode(Node):
         self.pub_disturbance = self.create_publisher(Float64, Topics.DISTURBANCE_ESTIMATE, DATA_QOS)
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, Topics.DIAGNOSTICS, DATA_QOS)
         self.inputs = [self.create_subscription(Float64, Topics.APPLIED_FLOW, self._on_applied_flow, DATA_QOS),
-                       self.create_subscription(Float64, Topics.LEVEL, self._on_level, DATA_QOS)]
+                       self.create_subscription(Float64, Topics.LEVEL, WithMessageInfo(self._on_level), DATA_QOS)]
         self.create_subscription(String, Topics.CONTROLLER_MODE, self._on_mode, LATCHED_QOS)
 
         # Wall time or sim time, fixed at start-up, as the controller's (the order of the outputs).
         self.wall_clock = not self.get_clock().ros_time_is_active
         self.active_model = design_model("nmpc")
         self.last_good: Time | None = None  # node-clock time of the last estimate
+        # Node-clock time of the newest level the pairing took: the stamp of the estimate made with it.
+        self.measured_at: Time | None = None
         self._last_problem = ""
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.wait_timer = self.create_timer(INPUT_WAIT_PERIOD, self._on_wait_timer, clock=steady, autostart=False)
@@ -120,8 +124,22 @@ class EstimatorNode(Node):
     def _on_applied_flow(self, msg: Float64) -> None:
         self._handle(self.pairing.applied_flow(msg.data))
 
-    def _on_level(self, msg: Float64) -> None:
-        self._handle(self.pairing.level(msg.data, time.monotonic()))
+    def _on_level(self, msg: Float64, message_info: dict) -> None:
+        rejected = self.pairing.rejected_measurements
+        result = self.pairing.level(msg.data, time.monotonic())
+        if self.pairing.rejected_measurements == rejected:
+            self.measured_at = self._measurement_time(message_info)
+        self._handle(result)
+
+    def _measurement_time(self, message_info: dict) -> Time:
+        """When the level was measured: on wall time the time the plant published it (its DDS
+        source timestamp, on the system clock as the node clock; a message that waited in a
+        queue keeps it), on sim time the node clock now (the sim clock stands while a lockstep
+        sample is worked through)."""
+        published = message_info.get("source_timestamp") or 0
+        if self.wall_clock and published > 0:
+            return Time(nanoseconds=published, clock_type=self.get_clock().clock_type)
+        return self.get_clock().now()
 
     def _on_wait_timer(self) -> None:
         self._handle(self.pairing.expire(time.monotonic(), self.values["input_wait"]))
@@ -143,7 +161,9 @@ class EstimatorNode(Node):
     # -- outputs -------------------------------------------------------------------------
     def _publish_estimate(self, estimate: StateEstimate) -> None:
         msg = JointState()
-        msg.header.stamp = self.get_clock().now().to_msg()
+        # Stamped with its measurement's time, as the data it describes: a controller can tell
+        # an estimate that lags behind its last command (tank_mpc.supervisor).
+        msg.header.stamp = (self.measured_at or self.get_clock().now()).to_msg()
         fields = estimate.fields()
         msg.name, msg.position = [n for n, _ in fields], [v for _, v in fields]
         # The controller's sample waits for state_estimate. On wall time it goes out first (the
@@ -192,8 +212,17 @@ class EstimatorNode(Node):
         self._last_problem = ""
 
 
+#: The estimator's executor without ``--executor``: rclpy's EventsExecutor. Its inputs are the
+#: plant's two messages per sample (the applied flow, then the level) and the estimate waits
+#: for both; the SingleThreadedExecutor rebuilds its wait set in Python for each, and the
+#: level-to-estimate hop took 2.3 ms (median by the messages' source timestamps, T_s = 0.1 s)
+#: against 1.6 ms. Under a burst of levels its estimates lag behind its queue; they carry the
+#: time of their measurement, by which the controller tells them from current ones.
+DEFAULT_EXECUTOR = "events"
+
+
 def main(args: list[str] | None = None) -> int:
-    return run_node(EstimatorNode, args)
+    return run_node(EstimatorNode, args, default_executor=DEFAULT_EXECUTOR)
 
 
 if __name__ == "__main__":

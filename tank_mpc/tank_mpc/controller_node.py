@@ -27,7 +27,6 @@ input, rate-limited, to the open-loop flow that holds the reference
 """
 from __future__ import annotations
 
-import inspect
 import math
 import time
 
@@ -52,6 +51,7 @@ from tank_plant.estimate import StateEstimate, finite_float
 from tank_plant.modes import MODES
 from tank_plant.params import package_config, read_parameter_files
 from tank_plant.ros.diagnostics import STARTUP_STATUS_PERIOD, diagnostic_array, diagnostic_status
+from tank_plant.ros.delivery import WithMessageInfo
 from tank_plant.ros.graph import FirstDelivery, publishers_matched, subscribed_by
 from tank_plant.ros.names import (
     CLOCK_SUBSCRIPTION_QOS, COMMAND_QOS, DATA_QOS, DEFAULT_NAMESPACE, LATCHED_QOS, Topics,
@@ -122,6 +122,7 @@ class ControllerNode(Node):
 
         self.estimate: StateEstimate | None = None
         self.estimate_time: Time | None = None  # node-clock time the estimate arrived
+        self.estimate_measured: float | None = None  # [s] its header.stamp: when its measurement was made
         self.fresh_estimate = False  # an estimate arrived since the last sample was solved
         self.due_since: float | None = None  # wall time the estimate of the due sample is expected
         self.sample_timer = None
@@ -180,6 +181,8 @@ class ControllerNode(Node):
             self.get_logger().warning(f"ignored {exc}", throttle_duration_sec=1.0)
             return
         self.estimate_time = self.get_clock().now()
+        stamp = Time.from_msg(msg.header.stamp, clock_type=self.get_clock().clock_type)
+        self.estimate_measured = stamp.nanoseconds / 1e9 if stamp.nanoseconds > 0 else None
         self.fresh_estimate = True
         if self.wall_clock:
             self._on_wall_estimate()
@@ -190,8 +193,13 @@ class ControllerNode(Node):
         elif self.due_since is not None:
             self._run_sample()
 
-    def _once(self, callback) -> FirstDeliveryCallback:
-        return FirstDeliveryCallback(self.reference_once, callback)
+    def _once(self, callback) -> WithMessageInfo:
+        """The callback of one of the two subscriptions of a reference topic: ``callback(msg)``
+        for the first delivery of each message only (:class:`FirstDelivery`, by its message info)."""
+        def first_delivery(msg, message_info) -> None:
+            if self.reference_once.first(message_info):
+                callback(msg)
+        return WithMessageInfo(first_delivery)
 
     def _on_setpoint(self, msg: Float64) -> None:
         value = finite_float(msg.data)
@@ -323,7 +331,7 @@ class ControllerNode(Node):
         self.fresh_estimate = False
         now = self.get_clock().now()
         age = math.inf if self.estimate_time is None else (now - self.estimate_time).nanoseconds / 1e9
-        decision = self.supervisor.step(now.nanoseconds / 1e9, self.estimate, age)
+        decision = self.supervisor.step(now.nanoseconds / 1e9, self.estimate, age, self.estimate_measured)
         # On wall time the flow goes out first (the loop's latency). On sim time the plant
         # advances on inlet_flow: everything else of this sample goes out first, so that each
         # message of sample k is published before /clock = t_{k+1}.
@@ -377,25 +385,6 @@ class ControllerNode(Node):
     def _publish_status(self, level: bytes, message: str, values: dict) -> None:
         status = diagnostic_status(self.get_fully_qualified_name(), "MPC", level, message, values)
         self.pub_diagnostics.publish(diagnostic_array(self, status))
-
-
-class FirstDeliveryCallback:
-    """The callback of one of the two subscriptions of a reference topic: ``callback(msg)``
-    for the first delivery of each message only (:class:`FirstDelivery`, by its message
-    info). It declares the signature (msg, message_info), so rclpy passes the message info;
-    rclpy's wait-set executors call it with the two, the EventsExecutor of rclpy 7.1 (Jazzy)
-    with the pair as one tuple: both calls are accepted."""
-
-    __signature__ = inspect.Signature([inspect.Parameter(name, inspect.Parameter.POSITIONAL_ONLY)
-                                       for name in ("msg", "message_info")])
-
-    def __init__(self, once: FirstDelivery, callback) -> None:
-        self.once, self.callback = once, callback
-
-    def __call__(self, *delivery) -> None:
-        msg, message_info = delivery if len(delivery) == 2 else delivery[0]
-        if self.once.first(message_info):
-            self.callback(msg)
 
 
 def main(args: list[str] | None = None) -> int:

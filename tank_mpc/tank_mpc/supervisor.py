@@ -3,7 +3,10 @@ run this same code.
 
 Per sample t, with the latest state estimate (its age [s]) and the reference profile:
 
-1. u_{-1}: the flow applied over the past sample as the estimate reports it; else the last
+1. u_{-1}: the flow applied over the past sample as the estimate reports it, unless the
+   estimate's measurement came before the last published input (a lagging estimate, e.g. an
+   estimator working through a backlog: its applied flow is older than that input, and a
+   step from it could break the rate limit against what the valve has now); else the last
    published input; else the steady-state flow of the estimated level.
 2. No estimate, or one older than ``estimate_timeout``: the **safe input**: move,
    rate-limited, towards the open-loop flow that holds the reference, k_v*sqrt(r_0) - d_hat
@@ -63,7 +66,8 @@ class ControllerSupervisor:
         self.mode = mode
         self.estimate_timeout = estimate_timeout
         self.reference: ReferenceProfile | None = None
-        self.last_flow: float | None = None
+        self.last_flow: float | None = None  # the last input returned [m^3/s] ...
+        self.last_flow_time = -math.inf  # ... and the time of its sample [s]
         self.consecutive_failures = 0
         self.fallbacks = 0
         self.samples = 0
@@ -100,11 +104,13 @@ class ControllerSupervisor:
         return f"reference received, clipped into the level bounds [{s.h_min}, {s.h_max}] m"
 
     # -- the sample -------------------------------------------------------------------
-    def step(self, t: float, estimate: StateEstimate | None, age: float = 0.0) -> Decision:
+    def step(self, t: float, estimate: StateEstimate | None, age: float = 0.0,
+             measured_at: float | None = None) -> Decision:
         """The input of the sample at time ``t`` [s] (see the module docstring); ``age`` [s]
-        of ``estimate``."""
+        of ``estimate``, ``measured_at`` [s, the clock of ``t``] the time of the measurement it
+        was corrected with (None: not known, taken as current)."""
         model = design_model(self.mode)
-        u_prev = self._previous_input(estimate, model)
+        u_prev = self._previous_input(estimate, model, measured_at)
         r = None if self.reference is None else self.reference.preview(t, self.settings.N, self.params.T_s)
         if estimate is None or age > self.estimate_timeout:
             if self.last_flow is not None:  # a stale estimate's applied flow is as old as it
@@ -119,16 +125,18 @@ class ControllerSupervisor:
         u = solution.u
         if not math.isfinite(u):  # cannot happen (every path is bounded); never return it
             u = safe_input(u_prev, u_prev, self.params, self.settings)
-        self.last_flow = u
+        self.last_flow, self.last_flow_time = u, t
         self.samples += 1
         return Decision(u, u_prev, solution, severity,
                         estimate.level[model] if estimate is not None else math.nan,
                         estimate.disturbance[model] if estimate is not None else math.nan,
                         float(r[0]) if r is not None else math.nan)
 
-    def _previous_input(self, estimate: StateEstimate | None, model: str) -> float:
+    def _previous_input(self, estimate: StateEstimate | None, model: str, measured_at: float | None) -> float:
         if estimate is not None and estimate.applied_flow is not None:
-            return estimate.applied_flow
+            lagging = measured_at is not None and self.last_flow is not None and measured_at <= self.last_flow_time
+            if not lagging:
+                return estimate.applied_flow
         if self.last_flow is not None:
             return self.last_flow
         level = estimate.level[model] if estimate is not None else self.params.h_L

@@ -64,21 +64,22 @@ def events_executor(**kwargs: Any) -> Executor:
 EXECUTORS: dict[str, Callable[..., Executor]] = {"single": SingleThreadedExecutor, "events": events_executor}
 
 
-def executor_option(args: list[str] | None) -> Callable[..., Executor]:
+def executor_option(args: list[str] | None, default: str = "single") -> Callable[..., Executor]:
     """The executor named by ``--executor single|events`` among the process's arguments
     outside ``--ros-args`` (``args``, default sys.argv), e.g. ``ros2 run tank_mpc controller
-    --executor events --ros-args ...``; without it, the SingleThreadedExecutor."""
+    --executor events --ros-args ...``; without it, the node's ``default`` (a key of
+    :data:`EXECUTORS`)."""
     parser = argparse.ArgumentParser(add_help=False)
-    parser.add_argument("--executor", choices=EXECUTORS, default="single")
+    parser.add_argument("--executor", choices=EXECUTORS, default=default)
     own, _ = parser.parse_known_args(remove_ros_args(sys.argv if args is None else args)[1:])
     return EXECUTORS[own.executor]
 
 
 def run_node(factory: Callable[[], Node], args: list[str] | None = None,
-             drain: Callable[[Node], int] | None = None,
-             executor_class: Callable[[], Executor] | None = None) -> int:
-    """Create the node and spin it until Ctrl-C, SIGTERM or shutdown (see :func:`run_nodes`)."""
-    return run_nodes([factory], args, drain, executor_class)
+             drain: Callable[[Node], int] | None = None, default_executor: str = "single") -> int:
+    """Create the node and spin it until Ctrl-C, SIGTERM or shutdown (see :func:`run_nodes`),
+    in the executor of the process's ``--executor`` option, else ``default_executor``."""
+    return run_nodes([factory], args, drain, executor_option(args, default_executor))
 
 
 #: With ``drain``: after a signal, messages already received are handled until none
