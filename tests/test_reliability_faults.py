@@ -127,22 +127,25 @@ def test_controller_killed_plant_goes_failsafe(stack_factory):
 
     # Every command the controller sent, one per sample from sample 0 on: the plant never went
     # on without one before the kill (a timeout is logged with its sample time, at most 1/s).
+    # The last one the plant got is the sample before its first timeout; the probe may have
+    # one more, published as the SIGKILL came (it reached one reader, not the other).
     commands = stack.flows()
-    last = len(commands) - 1  # the sample of the last command
     timeouts = [float(t) for t in re.findall(r"no command within \S+ s at t = (\S+) s", stack.processes["plant"].output())]
-    assert all(t > last * T_S for t in timeouts), (last, timeouts)
+    assert timeouts, "the plant went on without a command after the kill and said so"
+    last = round(timeouts[0] / T_S) - 1  # the sample of the plant's last command
+    assert last in (len(commands) - 1, len(commands) - 2), (last, len(commands), timeouts)
 
     plant = stack.plant_samples()
     assert [int(s["sample"]) for s in plant] == list(range(len(plant)))
     held = plant[last + 1:first_failsafe]
     assert first_failsafe - last == round(VALVE.command_timeout / T_S), (last, first_failsafe)
-    assert all(s["failsafe_active"] == "False" and float(s["inlet_flow_m3s"]) == commands[-1] for s in held), held
+    assert all(s["failsafe_active"] == "False" and float(s["inlet_flow_m3s"]) == commands[last] for s in held), held
     assert all(s["failsafe_active"] == "True" and float(s["inlet_flow_m3s"]) == VALVE.failsafe_flow
                for s in plant[first_failsafe:]), plant[first_failsafe:]
     assert engaged["level"] == WARN and engaged["message"] == "fail-safe flow: no command", engaged
     # applied_inlet_flow of sample k: the mean over [t_{k-1}, t_k]; the valve switched at t_{first_failsafe}
     applied = stack.applied_flows()
-    assert applied[last + 1:first_failsafe + 1] == [commands[-1]] * (first_failsafe - last), applied[last:]
+    assert applied[last + 1:first_failsafe + 1] == [commands[last]] * (first_failsafe - last), applied[last:]
     assert set(applied[first_failsafe + 1:]) == {VALVE.failsafe_flow}, applied[first_failsafe:]
     levels = stack.levels()
     assert max(levels) <= H_MAX and levels[-1] < max(levels[last:])
