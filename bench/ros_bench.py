@@ -116,13 +116,16 @@ def lockstep(mode: str, domain: int) -> dict:
 
 
 class Observer:
-    """An rclpy node in this process timing the arrival of levels and flows."""
+    """An rclpy node in this process recording, per namespace and topic (level, inlet_flow),
+    each message's publication time (its DDS source timestamp, when the publishing node sent
+    it) and its arrival at this node's callback [s, system clock]."""
 
     def __init__(self, domain: int, namespaces: list[str]) -> None:
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
         from std_msgs.msg import Float64
 
+        from tank_plant.ros.delivery import WithMessageInfo
         from tank_plant.ros.names import DATA_QOS
 
         self.rclpy = rclpy
@@ -131,12 +134,24 @@ class Observer:
         self.node = rclpy.create_node("bench_observer", context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
+        self.published: dict[str, dict[str, list[float]]] = {ns: {"level": [], "inlet_flow": []} for ns in namespaces}
         self.arrivals: dict[str, dict[str, list[float]]] = {ns: {"level": [], "inlet_flow": []} for ns in namespaces}
+
+        def record(ns: str, topic: str):
+            def callback(_msg, message_info) -> None:
+                self.arrivals[ns][topic].append(time.time())
+                self.published[ns][topic].append(message_info["source_timestamp"] / 1e9)
+            return WithMessageInfo(callback)
+
         for ns in namespaces:
             for topic in ("level", "inlet_flow"):
-                self.node.create_subscription(Float64, f"{ns}/{topic}",
-                                              lambda _msg, ns=ns, topic=topic: self.arrivals[ns][topic].append(time.perf_counter()),
-                                              DATA_QOS)
+                self.node.create_subscription(Float64, f"{ns}/{topic}", record(ns, topic), DATA_QOS)
+
+    def clear(self) -> None:
+        for records in (self.published, self.arrivals):
+            for topics in records.values():
+                for times in topics.values():
+                    times.clear()
 
     def spin_for(self, seconds: float) -> None:
         end = time.monotonic() + seconds
@@ -169,7 +184,11 @@ def _params_file(directory: Path, sample_time: float) -> Path:
 
 
 def realtime_loop(domain: int, work: Path) -> dict:
-    """Latency from a published measurement to the published flow, timer jitter, and RSS."""
+    """The loop's latency, from the plant's publication of a level to the controller's
+    publication of the flow it brings about, and each timer's jitter, from the intervals
+    between publications: all by the DDS source timestamps, so that the observer's own
+    scheduling does not count (the latency at the observer's callbacks is kept beside it).
+    And each node's RSS."""
     env = _env(domain)
     params = ["--params-file", str(_params_file(work, LATENCY_SAMPLE_TIME))]
     observer = Observer(domain, ["/tank"])
@@ -177,26 +196,27 @@ def realtime_loop(domain: int, work: Path) -> dict:
     try:
         observer.spin_for(5.0)  # warm-up: discovery, first samples, solver caches
         rss_warm = {n: psutil.Process(p.pid).memory_info().rss for n, p in processes.items()}
-        for key in observer.arrivals["/tank"]:
-            observer.arrivals["/tank"][key].clear()
+        observer.clear()
         observer.spin_for(LATENCY_DURATION)
-        window_end = time.perf_counter()
+        window_end = time.time()
         rss_end = {n: psutil.Process(p.pid).memory_info().rss for n, p in processes.items()}
         # the flow of a level that came just before the window's end comes just after it
         observer.spin_for(LATENCY_SAMPLE_TIME)
     finally:
         _stop(list(processes.values()))
         observer.close()
-    arrivals = observer.arrivals["/tank"]
-    levels = [t for t in arrivals["level"] if t <= window_end]
-    latencies, missed = loop_latencies(levels, arrivals["inlet_flow"], LATENCY_SAMPLE_TIME / 2)
-    flows = [t for t in arrivals["inlet_flow"] if t <= window_end]
+    published, arrivals = observer.published["/tank"], observer.arrivals["/tank"]
+    levels = [t for t in published["level"] if t <= window_end]
+    latencies, missed = loop_latencies(levels, published["inlet_flow"], LATENCY_SAMPLE_TIME / 2)
+    at_observer, _ = loop_latencies([t for t in arrivals["level"] if t <= window_end], arrivals["inlet_flow"],
+                                    LATENCY_SAMPLE_TIME / 2)
+    flows = [t for t in published["inlet_flow"] if t <= window_end]
     jitter_plant = np.abs(np.diff(levels) - LATENCY_SAMPLE_TIME)
     jitter_controller = np.abs(np.diff(flows) - LATENCY_SAMPLE_TIME)
     return {
         "sample_time_s": LATENCY_SAMPLE_TIME, "samples": len(levels), "missed_deadlines": missed,
-        "latency_s": _distribution(latencies), "plant_timer_jitter_s": _distribution(jitter_plant),
-        "controller_timer_jitter_s": _distribution(jitter_controller),
+        "latency_s": _distribution(latencies), "latency_at_observer_s": _distribution(at_observer),
+        "plant_timer_jitter_s": _distribution(jitter_plant), "controller_timer_jitter_s": _distribution(jitter_controller),
         "rss_after_warmup_mb": {n: v / 2**20 for n, v in rss_warm.items()},
         "rss_end_mb": {n: v / 2**20 for n, v in rss_end.items()},
     }
@@ -250,7 +270,8 @@ def targets(ros: dict) -> list[dict]:
                          f"{SHORT_DURATION:g} s run) / samples between", ls["per_sample_s"], "<=",
                          LOCKSTEP_SAMPLE_TARGET, "s", f"lockstep.{mode}.per_sample_s")]
     rt = ros["realtime"]
-    out.append(_outcome("latency_p99", f"real time: measurement -> flow latency p99 (T_s = {rt['sample_time_s']} s)",
+    out.append(_outcome("latency_p99", f"real time: measurement -> flow latency p99, publication to publication "
+                        f"(T_s = {rt['sample_time_s']} s)",
                         rt["latency_s"]["p99"], "<=", REALTIME_P99_TARGET, "s", "realtime.latency_s.p99"))
     for which in ("plant", "controller"):
         out.append(_outcome(f"jitter_p99[{which}]", f"real time: {which} timer jitter p99",
@@ -292,9 +313,10 @@ def markdown_lines(ros: dict) -> list[str]:
               f"Real time, T_s = {rt['sample_time_s']} s, {rt['samples']} samples, {rt['missed_deadlines']} missed "
               "(no flow within T_s/2), times median / p99 / max in ms:", "",
               "| figure | median / p99 / max [ms] |", "|---|---|",
-              f"| measurement -> flow latency | {dist(rt['latency_s'])} |",
-              f"| plant timer jitter | {dist(rt['plant_timer_jitter_s'])} |",
-              f"| controller timer jitter | {dist(rt['controller_timer_jitter_s'])} |", "",
+              f"| measurement -> flow latency (publication to publication) | {dist(rt['latency_s'])} |",
+              f"| the same at the observer's callbacks | {dist(rt['latency_at_observer_s'])} |",
+              f"| plant timer jitter (between level publications) | {dist(rt['plant_timer_jitter_s'])} |",
+              f"| controller timer jitter (between flow publications) | {dist(rt['controller_timer_jitter_s'])} |", "",
               "| node | RSS after warm-up [MB] | RSS at the end [MB] |", "|---|---|---|"]
     lines += [f"| {n} | {rt['rss_after_warmup_mb'][n]:.1f} | {rt['rss_end_mb'][n]:.1f} |" for n in rt["rss_end_mb"]]
     fl, lat = ros["fleet"], ros["fleet"]["latency_s"]
