@@ -65,8 +65,15 @@ class StatusWatch:
         return [s["reference_levels_m"] for s in self.controller if "reference_levels_m" in s]
 
 
+def start_publish(args: list[str], env: dict, log: Path) -> NodeProcess:
+    return NodeProcess([sys.executable, str(SUPPORT / "topic_pub.py"), *args], env, log)
+
+
 def publish(args: list[str], env: dict, log: Path) -> None:
-    process = NodeProcess([sys.executable, str(SUPPORT / "topic_pub.py"), *args], env, log)
+    finish(start_publish(args, env, log))
+
+
+def finish(process: NodeProcess) -> None:
     try:
         assert process.wait(30) == 0, process.output()
     finally:
@@ -77,7 +84,10 @@ def test_readme_names_a_publish_command_for_every_commanded_topic():
     commands = readme_commands()
     assert set(commands) == {f"{NS}/setpoint", f"{NS}/reference_trajectory", f"{NS}/inlet_flow"}
     for topic in ("setpoint", "reference_trajectory"):
-        assert "--once" in commands[f"{NS}/{topic}"]
+        args = commands[f"{NS}/{topic}"]
+        assert "--once" in args
+        # the publisher stays long enough for a late match on the controller's side
+        assert "--keep-alive" in args and float(args[args.index("--keep-alive") + 1]) >= 1.0, args
 
 
 def test_readme_reference_commands_take_effect_every_time(ros_env, tmp_path, stop_at_teardown):
@@ -87,11 +97,19 @@ def test_readme_reference_commands_take_effect_every_time(ros_env, tmp_path, sto
     try:
         watch = StatusWatch(client)
         wait_for(lambda: any("t_s" in s for s in watch.controller), 60, "the stack's first sample")
+        # Each command once its predecessor has taken effect; that one may still be in its
+        # --keep-alive (the README's 1 s) and ends in the meantime.
+        previous = None
         for i in range(REPEATS):
             level = round(0.5 + 0.05 * i, 2)
             args = with_values(commands[f"{NS}/setpoint"], lambda v: v.update(data=level))
-            publish(args, ros_env, tmp_path / f"pub_setpoint_{i}.log")
+            process = start_publish(args, ros_env, tmp_path / f"pub_setpoint_{i}.log")
+            stop_at_teardown.append(process)
             wait_for(lambda: str([level]) in watch.references(), 10, f"setpoint #{i} = {level} taking effect")
+            if previous is not None:
+                finish(previous)
+            previous = process
+        finish(previous)
         wait_for(lambda: float(watch.controller[-1].get("reference_m", "nan")) == level, 10,
                  f"a sample solved for the last setpoint {level}")
         points = yaml.safe_load(commands[f"{NS}/reference_trajectory"][-1])["points"]

@@ -1,12 +1,13 @@
 """A stand-in for ``ros2 topic pub`` (Jazzy's ros2topic) in tests, with its behaviour:
 
-``python tests/support/topic_pub.py [--once | -t N] [-r RATE] [-w N] [--qos-durability D]
-[--qos-reliability R] [--qos-depth N] [--qos-history H] TOPIC TYPE VALUES``
+``python tests/support/topic_pub.py [--once | -t N] [-r RATE] [-w N] [--keep-alive S]
+[--qos-durability D] [--qos-reliability R] [--qos-depth N] [--qos-history H] TOPIC TYPE VALUES``
 
 A new node, a publisher with the preset ``default`` QoS (reliable, volatile, keep last 10)
 unless an option says otherwise; it waits until it has matched ``-w`` subscriptions
 (default 1 with ``--once``/``-t``, else 0), polling every 0.1 s; publishes VALUES (YAML)
-``times`` times at ``rate`` Hz, the first at once; stays alive 0.1 s and exits.
+``times`` times at ``rate`` Hz, the first at once; stays alive ``--keep-alive`` s (default
+0.1) and exits.
 """
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from tank_plant.ros.names import message_class
 from script_node import script_node
-KEEP_ALIVE = 0.1  # s, as ros2topic's --keep-alive default
+KEEP_ALIVE = 0.1  # s, ros2topic's --keep-alive default
 
 
 def set_fields(msg, values: dict):
@@ -49,6 +50,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("-1", "--once", action="store_true")
     parser.add_argument("-t", "--times", type=int, default=0)
     parser.add_argument("-w", "--wait-matching-subscriptions", type=int, default=None)
+    parser.add_argument("--keep-alive", type=float, default=KEEP_ALIVE)
     parser.add_argument("--qos-durability", default="volatile", choices=["volatile", "transient_local"])
     parser.add_argument("--qos-reliability", default="reliable", choices=["reliable", "best_effort"])
     parser.add_argument("--qos-depth", type=int, default=10)
@@ -81,7 +83,7 @@ def main(argv: list[str]) -> int:
             publisher.publish(msg)
             count += 1
             print(f"publishing #{count}: {msg}", flush=True)
-        time.sleep(KEEP_ALIVE)
+        time.sleep(args.keep_alive)
     return 0
 
 
