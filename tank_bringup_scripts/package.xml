@@ -33,6 +33,11 @@
   <exec_depend>rosbags</exec_depend>
   <exec_depend>mcap</exec_depend>
   <exec_depend>mcap-ros2-support</exec_depend>
+  <!-- The campaigns (tank_bringup_scripts.campaign): the Dask engine, Parquet, the progress bar. -->
+  <exec_depend>dask</exec_depend>
+  <exec_depend>distributed</exec_depend>
+  <exec_depend>pyarrow</exec_depend>
+  <exec_depend>tqdm</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

@@ -13,6 +13,7 @@ setup(
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config', glob('config/*.yaml') + glob('config/*.xml')),
         ('share/' + package_name + '/config/scenarios', glob('config/scenarios/*.yaml')),
+        ('share/' + package_name + '/config/campaigns', glob('config/campaigns/*.yaml')),
     ],
     install_requires=['setuptools'],
     zip_safe=True,
@@ -29,6 +30,7 @@ setup(
             'reference_publisher = tank_bringup_scripts.reference_publisher:main',
             'recorder = tank_bringup_scripts.recorder:main',
             'fleet = tank_bringup_scripts.fleet:main',
+            'campaign = tank_bringup_scripts.campaign:main',
         ],
     },
 )

@@ -25,6 +25,7 @@ from tank_estimator.estimators import make_estimators
 from tank_estimator.filters import EstimatorTuning
 from tank_estimator.mhe import MHESettings
 from tank_estimator.pairing import SamplePairing
+from tank_mpc.base import RecedingHorizonController
 from tank_mpc.settings import MPCSettings
 from tank_mpc.supervisor import ControllerSupervisor
 from tank_plant.model import TankParameters
@@ -85,12 +86,14 @@ def run_closed_loop(
     estimator: str = "ekf",
     mhe: MHESettings | None = None,
     plant_params: TankParameters | None = None,
+    controllers: dict[str, RecedingHorizonController] | None = None,
 ) -> ClosedLoopResult:
     """Run ``scenario`` with the controller ``mode`` (one of :data:`tank_plant.modes.MODES`);
     ``valve`` defaults to the plant's config/plant.yaml, its initial flow to the scenario's;
     ``estimator`` (ekf | mhe) estimates for the nonlinear design model. The controller and
     the estimators use the design model ``params``; the plant is simulated with
-    ``plant_params`` (default: ``params``; other values: plant-model mismatch)."""
+    ``plant_params`` (default: ``params``; other values: plant-model mismatch). ``controllers``:
+    prebuilt ones for ``params`` and ``settings`` (reset first; see :class:`ControllerSupervisor`)."""
     plant_params = params if plant_params is None else plant_params
     if plant_params.T_s != params.T_s:
         raise ValueError(f"the plant's sample time must be the design model's ({params.T_s} s), got {plant_params.T_s}")
@@ -99,7 +102,7 @@ def run_closed_loop(
     plant = PlantProcess(plant_params, scenario.initial_level, valve, disturbance=scenario.total_disturbance,
                          noise_std=scenario.noise_std, seed=scenario.seed)
     pairing = SamplePairing(params, make_estimators(params, tuning, estimator, mhe))
-    supervisor = ControllerSupervisor(params, settings, mode, nmpc_solver)
+    supervisor = ControllerSupervisor(params, settings, mode, nmpc_solver, controllers=controllers)
     supervisor.set_reference(scenario.reference)
     n = scenario.samples(params)
     rows = {name: np.empty(n) for name in ("t", "r", "h", "h_hat", "d_hat", "u", "solve")}

@@ -57,7 +57,7 @@ import scipy.sparse as sp
 
 from tank_mpc.base import RecedingHorizonController
 from tank_mpc.compiled import CompiledFunction, InProcessFunction, load_or_in_process
-from tank_mpc.settings import OSQP_RHO, MPCSettings, MPCSolution, osqp_options
+from tank_mpc.settings import MPCSettings, MPCSolution, osqp_options
 from tank_plant.model import TankParameters, euler_step
 
 #: Rows of the QP per stage: dynamics, rate, level >=, level <=, input bound, slack >= 0.
@@ -93,7 +93,7 @@ class LTVMPC(RecedingHorizonController):
 
     def __init__(self, params: TankParameters, settings: MPCSettings) -> None:
         super().__init__(params, settings)
-        N, st = settings.N, settings
+        N = settings.N
         n = VARIABLES_PER_STAGE * N
         self._iu, self._ix, self._isl = (np.arange(j, n, VARIABLES_PER_STAGE) for j in range(3))
         self.linearisation = euler_linearisation(params, N)
@@ -115,11 +115,7 @@ class LTVMPC(RecedingHorizonController):
         self._r = slice(SAMPLE_DATA, SAMPLE_DATA + N)
         self._plan = self._data[SAMPLE_DATA + N:]  # a view: the plan is written in place
         self._Ax, self._qv, self._lv, self._uv, self._lin, self._scalars = self._fn.outputs
-        self._solver = osqp.OSQP()
-        self._solver.setup(
-            self._P, self._q_template.copy(), self._A, self._l_template.copy(), self._u_template.copy(),
-            **osqp_options(st),
-        )
+        self._setup_solver()
         self._planned = False  # the plan buffer holds the optimal inputs of the last successful solve
         self._linearised = False  # the linearisation buffer holds a sample's
         self._warm = False  # the warm-start buffers hold the last solution, shifted
@@ -253,11 +249,20 @@ class LTVMPC(RecedingHorizonController):
             levels.append(float(euler_step(levels[-1], float(u_k), d, self.params)))
         return np.array(levels)
 
+    def _setup_solver(self) -> None:
+        """A new OSQP solver on the constant structure (its data is updated every sample)."""
+        self._solver = osqp.OSQP()
+        self._solver.setup(
+            self._P, self._q_template.copy(), self._A, self._l_template.copy(), self._u_template.copy(),
+            **osqp_options(self.settings),
+        )
+
     def _reset_solver(self) -> None:
+        """Forget the plan and the warm start. The solver is set up anew: its matrix, scaling and
+        step size adapted to the last sample's linearisation are gone, as in a new controller."""
         self._planned = False
         self._warm = False
-        self._solver.update_settings(rho=OSQP_RHO)  # forget the rho adapted to earlier problems
-        self._solver.warm_start(x=np.zeros(self._A.shape[1]), y=np.zeros(self._A.shape[0]))
+        self._setup_solver()
 
     def nominal_inputs(self, u_prev: float) -> np.ndarray:
         """ubar of this sample: the last optimal inputs shifted by one sample, or u_{-1} held."""

@@ -59,10 +59,21 @@ class ControllerSupervisor:
     """See the module docstring. ``mode`` one of :data:`tank_plant.modes.MODES`."""
 
     def __init__(self, params: TankParameters, settings: MPCSettings, mode: str = "nmpc",
-                 nmpc_solver: str = "sqp", estimate_timeout: float = math.inf) -> None:
+                 nmpc_solver: str = "sqp", estimate_timeout: float = math.inf,
+                 controllers: dict[str, RecedingHorizonController] | None = None) -> None:
+        """``controllers``: one per mode, built for ``params`` and ``settings`` (solvers reused
+        across runs, e.g. by a campaign's worker); each is reset, so the supervisor starts as
+        with new ones. Default: built here."""
         design_model(mode)
         self.params, self.settings, self.nmpc_solver = params, settings, nmpc_solver
-        self.controllers: dict[str, RecedingHorizonController] = make_controllers(params, settings, nmpc_solver)
+        if controllers is None:
+            controllers = make_controllers(params, settings, nmpc_solver)
+        else:
+            for controller in controllers.values():
+                if controller.params != params or controller.settings != settings:
+                    raise ValueError("the controllers given were built for other parameters or settings")
+                controller.reset()
+        self.controllers: dict[str, RecedingHorizonController] = controllers
         self.mode = mode
         self.estimate_timeout = estimate_timeout
         self.reference: ReferenceProfile | None = None
