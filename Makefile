@@ -48,6 +48,7 @@ colcon: setup
 bench: setup
 	$(PIP) install -r requirements-bench.txt -c constraints.txt
 	$(PY) -m bench.run $(ARGS)
+	$(PY) -m bench.campaign_bench
 
 SOAK_HOURS ?= 24
 soak: setup

@@ -1,0 +1,100 @@
+"""The campaigns' cost (``make bench``; alone: ``python -m bench.campaign_bench [--runs 120]``).
+
+* runs per second of a campaign (NMPC, paper scenario, the robustness spread) with 1 and with
+  2 embedded workers, the same runs; the scaling 2 workers / 1 worker (target >= 1.8 on 2 cores);
+* one paper-scenario run inside a 1-worker campaign (end to end: its elapsed time / runs) against
+  a bare ``run_closed_loop`` in one process, solvers built per run as ``simulate`` does (target
+  <= 1.1).
+
+Writes ``bench/campaign.json`` and ``bench/campaign.md``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+SPEC = """
+modes: [nmpc]
+runs: {runs}
+seed: 5
+plant: {{k_v: {{uniform: [-20, 20]}}, R2: {{uniform: [-10, 10]}}}}
+noise: {{uniform: [0.0, 0.005]}}
+"""
+OUT = Path(__file__).resolve().parent
+
+
+def campaign_timing(runs: int, workers: int, root: Path) -> dict:
+    """The timing.json of a campaign of ``runs`` NMPC runs on ``workers`` embedded workers."""
+    spec = root / f"spec{runs}.yaml"
+    spec.write_text(SPEC.format(runs=runs))
+    out = root / f"out_{workers}"
+    done = subprocess.run([sys.executable, "-m", "tank_bringup_scripts.campaign", str(spec), "--out", str(out),
+                           "--workers", str(workers)], capture_output=True, text=True, timeout=3600)
+    if done.returncode != 0:
+        raise RuntimeError(f"campaign failed: {done.stderr[-2000:]}")
+    return json.loads((out / "timing.json").read_text())
+
+
+def bare_run_seconds(repeats: int) -> float:
+    """Median wall time [s] of ``run_closed_loop`` (NMPC, paper), solvers built per run."""
+    from tank_bringup_scripts.campaign_runner import configuration
+    from tank_bringup_scripts.closed_loop import run_closed_loop
+
+    config = configuration("paper")
+    run_closed_loop("nmpc", config.scenario, config.params, config.settings, config.tuning)  # the compiled cache warm
+    times = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        run_closed_loop("nmpc", config.scenario, config.params, config.settings, config.tuning)
+        times.append(time.perf_counter() - started)
+    return statistics.median(times)
+
+
+def measure(runs: int) -> dict:
+    with tempfile.TemporaryDirectory() as directory:
+        root = Path(directory)
+        one, two = campaign_timing(runs, 1, root), campaign_timing(runs, 2, root)
+    bare = bare_run_seconds(20)
+    per_run = one["elapsed_s"] / one["runs"]
+    return {"runs": runs, "one_worker": one, "two_workers": two,
+            "scaling": two["runs_per_s"] / one["runs_per_s"], "bare_run_s": bare,
+            "campaign_run_s": per_run, "campaign_over_bare": per_run / bare}
+
+
+def markdown(result: dict) -> str:
+    one, two = result["one_worker"], result["two_workers"]
+    rows = [
+        ("runs per second, 1 worker", f"{one['runs_per_s']:.2f} (overhead {100 * one['overhead']:.1f} %)", ""),
+        ("runs per second, 2 workers", f"{two['runs_per_s']:.2f} (overhead {100 * two['overhead']:.1f} %)", ""),
+        ("scaling 2 / 1 workers", f"{result['scaling']:.2f}x", "≥ 1.8x " + ("✔" if result["scaling"] >= 1.8 else "✘")),
+        ("one run in a 1-worker campaign / bare run_closed_loop",
+         f"{1e3 * result['campaign_run_s']:.0f} / {1e3 * result['bare_run_s']:.0f} ms = "
+         f"{result['campaign_over_bare']:.2f}x", "≤ 1.1x " + ("✔" if result["campaign_over_bare"] <= 1.1 else "✘")),
+    ]
+    lines = [f"# Campaign benchmark ({result['runs']} NMPC runs of the paper scenario, robustness spread)", "",
+             "| figure | measured | target |", "|---|---|---|"]
+    lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.campaign_bench", description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=120, help="runs of each campaign (default 120)")
+    parser.add_argument("--out", type=Path, default=OUT, help="directory of campaign.json and campaign.md")
+    args = parser.parse_args(argv)
+    result = measure(args.runs)
+    (args.out / "campaign.json").write_text(json.dumps(result, indent=1) + "\n")
+    text = markdown(result)
+    (args.out / "campaign.md").write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
