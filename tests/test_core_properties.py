@@ -64,7 +64,10 @@ def check_admissible(sol: MPCSolution, u_prev: float) -> None:
 @given(x0=levels, u_prev=flows, d=disturbances, reference=references)
 def test_nmpc_returns_admissible_flow(nmpc, x0, u_prev, d, reference):
     nmpc.reset()
-    check_admissible(nmpc.solve(x0, u_prev, d, reference), u_prev)
+    sol = nmpc.solve(x0, u_prev, d, reference)
+    check_admissible(sol, u_prev)
+    # Solved, not the fallback: a failed solve returns a held or shifted input, admissible whatever broke.
+    assert sol.success and sol.status == 'optimal', sol
 
 
 @PROPERTY
@@ -79,9 +82,12 @@ def test_lmpc_returns_admissible_flow(lmpc, x0, u_prev, d, reference):
 @PROPERTY
 @given(x0=levels, u_prev=flows, d=disturbances, reference=references)
 def test_controllers_admissible_without_reset(nmpc, lmpc, x0, u_prev, d, reference):
-    """Warm-started from an unrelated previous problem (as after a jump of the data)."""
+    """Warm-started from an unrelated previous problem (as after a jump of the data): solved,
+    not the fallback (which is admissible whatever broke the warm start)."""
     for controller in (nmpc, lmpc):
-        check_admissible(controller.solve(x0, u_prev, d, reference), u_prev)
+        sol = controller.solve(x0, u_prev, d, reference)
+        check_admissible(sol, u_prev)
+        assert sol.success and sol.status == 'optimal', (controller.name, sol)
 
 
 def compare_with_ipopt(nmpc, ipopt, level_strategy, reference_strategy, max_examples, disturbance_strategy=disturbances):
