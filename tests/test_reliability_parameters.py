@@ -11,13 +11,13 @@ import time
 
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
-from rcl_interfaces.srv import DescribeParameters, ListParameters
+from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters, SetParameters, SetParametersAtomically
 from std_msgs.msg import Float64
 from trajectory_msgs.msg import JointTrajectory
 
 from support.fakes import FakeEstimator
 from support.limits import MPC, TANK, assert_flows_safe
-from support.probe import Probe
+from support.probe import Probe, parameter_msg
 from support.processes import ros_environment, start_node, stop_all, wait_for
 from tank_plant.ros.names import LATCHED_QOS
 
@@ -193,11 +193,49 @@ def test_read_only_parameters_rejected(node_rig, name):
     _check_unchanged_and_alive(rig, before)
 
 
+def _parameter_requests(name: str) -> list:
+    """(service type, service, request) of each parameter service of node ``name``, each
+    request changing nothing: the sets are rejected, one by rclpy (its type), one by the node's
+    own parameter callback (a value within the declared range that the node's checks refuse)."""
+    parameter, value = next((p, v) for p, v, words in OUT_OF_RANGE[name] if words != "out of range")
+    wrong_type = [parameter_msg("sample_time", "x")]
+    return [
+        (ListParameters, "list_parameters", ListParameters.Request()),
+        (DescribeParameters, "describe_parameters", DescribeParameters.Request(names=["sample_time"])),
+        (GetParameters, "get_parameters", GetParameters.Request(names=["sample_time"])),
+        (SetParameters, "set_parameters", SetParameters.Request(parameters=wrong_type)),
+        (SetParameters, "set_parameters", SetParameters.Request(parameters=[parameter_msg(parameter, value)])),
+        (SetParametersAtomically, "set_parameters_atomically", SetParametersAtomically.Request(parameters=wrong_type)),
+        (SetParametersAtomically, "set_parameters_atomically",
+         SetParametersAtomically.Request(parameters=[parameter_msg(parameter, value)])),
+    ]
+
+
 @pytest.mark.parametrize("name", list(NODES))
-def test_node_answered_every_request_and_parsed_the_stack_profile(node_rig, name):
-    """After the tests above: the node never dropped a reply, and Fast DDS read the stack's
-    profile (fastdds_discovery.xml, with its 'service' writer) without an XML error."""
-    output = node_rig(name).process.output()
+def test_node_answers_new_clients_at_once_and_parsed_the_stack_profile(node_rig, name):
+    """Each parameter service answers the one request of a client made just before it (the
+    moment the service's response writer has to match the new client's reader: with Fast DDS's
+    default 0.1 s wait it dropped the reply, "failed to send response"), with no retry, and
+    Fast DDS read the stack's profile (fastdds_discovery.xml, with its 'service' writer)
+    without an XML error. The test makes its own requests, so it holds alone and in any order."""
+    rig = node_rig(name)
+    node = rig.probe.node
+    for _ in range(2):
+        for srv_type, service, request in _parameter_requests(name):
+            with rig.probe.lock:
+                client = node.create_client(srv_type, f"{rig.fqn}/{service}")
+            try:
+                assert client.wait_for_service(timeout_sec=30), service
+                future = client.call_async(request)
+                wait_for(future.done, 10, f"the reply of {service} to a new client's only request")
+                result = future.result()
+                assert result is not None, service
+                outcomes = {SetParameters: lambda: result.results, SetParametersAtomically: lambda: [result.result]}
+                assert not any(r.successful for r in outcomes.get(srv_type, list)()), (service, result)
+            finally:
+                with rig.probe.lock:
+                    node.destroy_client(client)
+    output = rig.process.output()
     assert "failed to send response" not in output and "XMLPARSER" not in output, output[-3000:]
 
 
