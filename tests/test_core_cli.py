@@ -34,12 +34,36 @@ def test_csv(tmp_path, capsys):
     assert 'IAE' in capsys.readouterr().out  # the metrics table
 
 
+def colour_mask(picture, rgb, tolerance=0.02):
+    """Where the picture has colour ``rgb`` (the core of a line drawn in it)."""
+    return np.all(np.abs(picture[:, :, :3] - np.array(rgb)) < tolerance, axis=2)
+
+
 def test_png(tmp_path):
+    """The figure holds its curves (100 s of the paper's scenario: the reference steps up at
+    50 s). In the upper axes the NMPC's level, in its colour across more than half of the figure's width, rising
+    over the middle of it (where no legend is), and the reference's black vertical step; in the
+    lower axes the NMPC's inlet flow, as wide (the dotted bound drawn over it hides some), rising to the bound."""
+    from matplotlib import colors, image
+
     path = tmp_path / 'figure.png'
-    assert simulate.main(['--mode', 'nmpc', '--png', str(path), '--duration', '40']) == 0
-    data = path.read_bytes()
-    assert data[:8] == PNG_SIGNATURE
-    assert len(data) > 1000
+    assert simulate.main(['--mode', 'nmpc', '--png', str(path), '--duration', '100']) == 0
+    assert path.read_bytes()[:8] == PNG_SIGNATURE
+    picture = image.imread(path)
+    assert picture.shape[:2] == (720, 960), picture.shape  # 8 x 6 inches at 120 dpi
+    width = picture.shape[1]
+    middle = slice(int(0.35 * width), int(0.75 * width))  # t of about 35..80 s: no legend, no frame
+    blue = colour_mask(picture, colors.to_rgb('tab:blue'))
+    for name, rows in (('level', slice(0, 360)), ('inlet flow', slice(360, 720))):
+        curve = blue[rows]
+        covered = int(curve.any(axis=0).sum())
+        assert covered > 0.5 * width, f'{name}: {covered} of {width} columns hold the NMPC colour'
+        heights = np.nonzero(curve[:, middle].any(axis=1))[0]
+        assert heights.size and heights.max() - heights.min() > 100, f'{name}: no rise in the middle: {heights}'
+    upper = picture[:360, middle, :3]
+    dark_grey = (upper.max(axis=2) < 0.4) & (np.ptp(upper, axis=2) < 0.05)  # the thin black line, antialiased
+    step = int(dark_grey.sum(axis=0).max())
+    assert step > 100, f'reference: its longest black column in the middle is {step} px'
 
 
 def test_scenario_overrides(tmp_path):
