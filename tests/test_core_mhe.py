@@ -129,11 +129,49 @@ def test_bad_input_is_rejected_and_changes_nothing(mhe):
     assert (mhe.level, mhe.disturbance, mhe.window_length) == before
 
 
-def test_tuning_replaced_at_run_time_reaches_the_arrival_filter(params, tuning):
-    mhe = MovingHorizonEstimator(params, tuning)
-    new = EstimatorTuning(q_h=1e-6, q_d=1e-6, R=1e-4, p0_h=1e-4, p0_d=1e-4)
-    mhe.tuning = new
-    assert mhe.tuning is new and mhe._arrival.tuning is new and mhe._ekf.tuning is new
+def noisy_run(estimators, params, samples, rng, retune=None, at=None):
+    """Feed every estimator the same noisy readings of a resting tank at 0.4 m (2 cm noise),
+    replacing the tuning of ``retune`` (a list) by ``at`` after half the samples; per sample and
+    estimator the distance |estimate - reading| [m] after the correction."""
+    q = params.k_v * math.sqrt(0.4)
+    gaps = []
+    for k in range(samples):
+        if k == samples // 2:
+            for estimator in retune or []:
+                estimator.tuning = at
+        y = 0.4 + 0.02 * rng.normal()
+        for estimator in estimators:
+            estimator.correct(y)
+        gaps.append([abs(e.level - y) for e in estimators])
+        for estimator in estimators:
+            estimator.propagate(q)
+    return np.array(gaps)
+
+
+TRUST_READINGS = EstimatorTuning(q_h=1e-2, q_d=1e-4, R=1e-8, p0_h=1e-4, p0_d=1e-4)
+
+
+def test_tuning_replaced_at_run_time_changes_the_estimate(params, tuning):
+    """After a retune to a tiny measurement noise R the MHE's estimate follows the readings
+    (it smoothed 2 cm of noise before), while an MHE kept on the old tuning goes on smoothing."""
+    kept, retuned = MovingHorizonEstimator(params, tuning), MovingHorizonEstimator(params, tuning)
+    gaps = noisy_run([kept, retuned], params, 24, np.random.default_rng(7), retune=[retuned], at=TRUST_READINGS)
+    before, after = gaps[:12], gaps[-6:]  # after: the window holds only readings weighted by the new R
+    assert np.array_equal(before[:, 0], before[:, 1])
+    assert after[:, 0].mean() > 1e-3, after  # the old tuning smooths the noise (measured: 2.8 mm)
+    assert after[:, 1].max() < 1e-5, after  # the new one trusts the readings (measured: < 3e-8 m)
+    assert retuned.tuning is TRUST_READINGS and kept.failures == retuned.failures == 0
+
+
+def test_tuning_replaced_at_run_time_reaches_the_fallback(params, tuning):
+    """A failing MHE (one iteration) falls back to its EKF: after the retune that is an EKF
+    retuned at the same sample, not one on the old tuning."""
+    mhe = MovingHorizonEstimator(params, tuning, MHESettings(max_iter=1))
+    ekf, old = ExtendedKalmanFilter(params, tuning), ExtendedKalmanFilter(params, tuning)
+    noisy_run([mhe, ekf, old], params, 12, np.random.default_rng(8), retune=[mhe, ekf], at=TRUST_READINGS)
+    assert mhe.last_status == 'Maximum_Iterations_Exceeded'
+    assert mhe.level == pytest.approx(ekf.level, abs=1e-12) and mhe.disturbance == pytest.approx(ekf.disturbance, abs=1e-12)
+    assert abs(mhe.level - old.level) > 1e-3, (mhe.level, old.level)
 
 
 def test_bounds_hold_in_the_whole_window(params, tuning):
