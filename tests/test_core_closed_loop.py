@@ -165,12 +165,28 @@ def test_lmpc_undershoots_more_than_nmpc_on_the_step_down(paper, metrics):
     assert metrics['lmpc'].undershoot >= metrics['nmpc'].undershoot + 0.02
 
 
-def test_nmpc_tracks_better(config, paper, metrics):
-    params, _, _ = config
-    iae = {mode: float(np.sum(np.abs(paper[mode].reference - paper[mode].level)) * params.T_s) for mode in MODES}
-    assert iae['nmpc'] < iae['lmpc'], iae  # measured 40.7 vs 42.9 m s
-    for mode in MODES:
-        assert metrics[mode].iae == pytest.approx(iae[mode], rel=1e-12)
+def test_nmpc_tracks_better(metrics):
+    iae = {mode: metrics[mode].iae for mode in MODES}
+    assert iae['nmpc'] < iae['lmpc'], iae
+    # The figures of the README's results table (40.689, 42.880 m s), to 1 %: a run cut short
+    # by a slow solve may move them a little, a changed formula (a trapezoid, a missing T_s) more.
+    assert iae == pytest.approx({'nmpc': 40.689, 'lmpc': 42.880}, rel=0.01)
+
+
+def test_metrics_of_a_hand_computed_trajectory(config):
+    """Five samples, worked out by hand: the reference steps from 0.4 to 0.8 m at the third,
+    the level lags: |r - h| = 0, 0.1, 0.3, 0.1, 0.1 m."""
+    params, settings, _ = config
+    t = np.arange(5) * params.T_s
+    reference = np.array([0.4, 0.4, 0.8, 0.8, 0.8])
+    level = np.array([0.4, 0.5, 0.5, 0.7, 0.9])
+    flow = np.full(5, params.q_L)
+    m = compute_metrics(t, reference, level, flow, np.array([1e-3, 2e-3, 4e-3, 3e-3, 5e-3]), params, settings,
+                        params.q_L)
+    assert m.iae == pytest.approx(0.6 * params.T_s, rel=1e-12)  # sum |r - h| * T_s
+    assert m.ise == pytest.approx(0.12 * params.T_s, rel=1e-12)  # sum (r - h)^2 * T_s
+    assert m.overshoot == pytest.approx(0.1, abs=1e-12) and m.undershoot == 0.0
+    assert m.violations == 0 and (m.solve_time_median, m.solve_time_max) == (3e-3, 5e-3)
 
 
 def test_csv_round_trip(tmp_path, paper):
