@@ -172,6 +172,19 @@ def test_bag_writer_refuses_an_existing_bag(tmp_path):
 
 # -- recovery of a truncated file ---------------------------------------------------------------
 
+def mcap_chunk_ends(data: bytes) -> list[int]:
+    """The byte offsets where the chunk records of an MCAP file end, read by the format's
+    framing (magic, then records of opcode u8, length u64 little-endian, body), not by the
+    recovery: an independent count of what a truncation leaves."""
+    ends, at = [], 8
+    while at + 9 <= len(data):
+        opcode, length = data[at], int.from_bytes(data[at + 1:at + 9], "little")
+        at += 9 + length
+        if opcode == 0x06 and at <= len(data):  # Chunk
+            ends.append(at)
+    return ends
+
+
 def test_recover_keeps_every_chunk_flushed_before_any_truncation(tmp_path):
     """A writer killed at any byte: every message flushed before that byte is recovered, with its
     topic, log and publish time and data, and nothing else."""
@@ -188,18 +201,20 @@ def test_recover_keeps_every_chunk_flushed_before_any_truncation(tmp_path):
     snapshot = mcap_file.read_bytes()  # as a SIGKILL leaves it: no summary, no metadata.yaml
     writer.close()
     sizes = {size for size, _ in flushed}
-    cuts = sorted(sizes | {s - 1 for s in sizes} | set(range(0, len(snapshot), len(snapshot) // 15)))
+    chunk_ends = mcap_chunk_ends(snapshot)
+    assert len(chunk_ends) == len(flushed) and [n for _, n in flushed] == list(range(2, len(written) + 1, 2))
+    cuts = sorted(sizes | {s - 1 for s in sizes} | set(range(0, len(snapshot), len(snapshot) // 15))
+                  | {end + d for end in chunk_ends for d in (-1, 0, 1)})  # a chunk record just (in)complete
     for cut in cuts:
         truncated = tmp_path / f"cut_{cut}.mcap"
         truncated.write_bytes(snapshot[:cut])
         if cut < 8:
             continue  # not even the magic: nothing to recover from
         result = recover(truncated, tmp_path / f"recovered_{cut}")
-        # every chunk flushed before the cut; the next one too once its chunk record (before its
-        # message index) is complete
-        expected = max([n for size, n in flushed if size <= cut], default=0)
-        assert result.messages in (expected, expected + 2) and result.chunks == result.messages // 2, (cut, result)
-        assert cut not in {size for size, _ in flushed} or result.messages == expected, (cut, result)
+        # every chunk whose chunk record is complete before the cut (its message index, written
+        # after it, need not be): 2 messages each
+        complete = sum(1 for end in chunk_ends if end <= cut)
+        assert (result.messages, result.chunks) == (2 * complete, complete), (cut, chunk_ends, result)
         expected = result.messages
         if cut in sizes:
             with Reader(result.bag) as reader:
