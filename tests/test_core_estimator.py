@@ -35,13 +35,33 @@ def test_make_filter(params, tuning):
         make_filter('quadratic', params, tuning)
 
 
+def retuned(tuning):
+    """A tuning other than ``tuning`` in every value."""
+    return tuning.replace(q_h=3 * tuning.q_h + 1e-6, q_d=2 * tuning.q_d + 1e-5, R=0.25 * tuning.R,
+                          p0_h=10 * tuning.p0_h + 1e-6, p0_d=20 * tuning.p0_d + 1e-6, d0=tuning.d0 + 0.004)
+
+
 @pytest.mark.parametrize('design', ['nonlinear', 'linear'])
-def test_initial_state_is_spec(params, tuning, design):
-    f = make_filter(design, params, tuning)
-    assert f.level == params.h_L and f.disturbance == 0.0
-    assert np.array_equal(f.P, np.diag([1e-4, 1e-4]))
-    assert np.array_equal(tuning.Q_w, np.diag([1e-6, 1e-4]))
-    assert tuning.R == 1e-4
+@pytest.mark.parametrize('which', ['package', 'retuned'])
+def test_initial_state_and_first_step_follow_the_tuning(params, tuning, design, which):
+    """The filter starts at (h_L, d_0) with P_0 = diag(p0_h, p0_d) of its tuning (SPEC section 4),
+    and its first correction and prediction use that tuning's R and Q_w: the Kalman update
+    written out by hand, whatever the numbers of the tuning are."""
+    t = {'package': tuning, 'retuned': retuned(tuning)}[which]
+    f = make_filter(design, params, t)
+    assert f.level == params.h_L and f.disturbance == t.d0
+    assert np.array_equal(f.P, np.diag([t.p0_h, t.p0_d])) and np.array_equal(t.Q_w, np.diag([t.q_h, t.q_d]))
+    f.reset(level=params.h_L)  # started (not started by the first measurement)
+    assert f.level == params.h_L and f.disturbance == t.d0 and np.array_equal(f.P, np.diag([t.p0_h, t.p0_d]))
+    P0, y = f.P.copy(), params.h_L + 0.01
+    f.correct(y)
+    gain = P0[:, 0] / (P0[0, 0] + t.R)  # H = (1, 0): the level is measured
+    assert f.level == pytest.approx(params.h_L + gain[0] * 0.01, rel=1e-9)
+    assert f.disturbance == pytest.approx(t.d0 + gain[1] * 0.01, rel=1e-9)
+    assert f.P[0, 0] == pytest.approx(P0[0, 0] * t.R / (P0[0, 0] + t.R), rel=1e-9)
+    P1 = f.P.copy()
+    f.propagate(params.q_L)
+    assert f.P[1, 1] == pytest.approx(P1[1, 1] + t.q_d, rel=1e-9)  # d is a random walk: F[1] = (0, 1)
 
 
 @pytest.mark.parametrize('h', [0.05, 0.4, 1.0, 1.6, PARAMS.h_max])

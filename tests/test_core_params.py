@@ -1,7 +1,9 @@
 """Core: ROS parameter files read without rclpy, and the validation of the values."""
+import math
 import textwrap
 
 import pytest
+import yaml
 
 from tank_estimator.filters import load_estimator_tuning
 from tank_mpc.settings import load_mpc_settings
@@ -169,11 +171,81 @@ def test_controller_and_estimator_files_name_bad_parameters(tmp_path):
         load_estimator_tuning(package_config('tank_estimator', 'estimator.yaml'), bad)
 
 
-def test_spec_defaults_of_controller_and_estimator():
-    s = load_mpc_settings()
-    assert (s.N, s.Q_x, s.Q_u, s.dq_min, s.dq_max, s.h_min, s.h_max) == (10, 1.0, 100.0, -0.01, 0.01, 0.0, 2.0)
-    t = load_estimator_tuning()
-    assert (t.q_h, t.q_d, t.R, t.p0_h, t.p0_d, t.d0) == (1e-6, 1e-4, 1e-4, 1e-4, 1e-4, 0.0)
+#: Every value of controller.yaml and estimator.yaml the core reads: (file, parameter, attribute of
+#: the settings it lands in, the retune's value where the file's is 0).
+FILE_VALUES = [
+    ('controller', 'mpc.horizon', 'N', 0), ('controller', 'mpc.weight_tracking', 'Q_x', 2.5),
+    ('controller', 'mpc.weight_input_rate', 'Q_u', 40.0), ('controller', 'mpc.input_rate_min', 'dq_min', -0.02),
+    ('controller', 'mpc.input_rate_max', 'dq_max', 0.005), ('controller', 'mpc.level_min', 'h_min', 0.1),
+    ('controller', 'mpc.level_max', 'h_max', 1.8), ('controller', 'mpc.level_slack_weight_linear', 'rho_1', 500.0),
+    ('controller', 'mpc.level_slack_weight_quadratic', 'rho_2', 50.0),
+    ('controller', 'nmpc.max_iterations', 'nmpc_max_iter', 0), ('controller', 'nmpc.tolerance', 'nmpc_tol', 1e-9),
+    ('controller', 'nmpc.time_budget', 'nmpc_time_budget', 0.5),
+    ('controller', 'lmpc.max_iterations', 'lmpc_max_iter', 0), ('controller', 'lmpc.tolerance', 'lmpc_tol', 1e-5),
+    ('estimator', 'estimator.process_noise_level', 'q_h', 4e-6),
+    ('estimator', 'estimator.process_noise_disturbance', 'q_d', 3e-4),
+    ('estimator', 'estimator.measurement_noise', 'R', 2.5e-5),
+    ('estimator', 'estimator.initial_covariance_level', 'p0_h', 1e-3),
+    ('estimator', 'estimator.initial_covariance_disturbance', 'p0_d', 2e-3),
+    ('estimator', 'estimator.initial_disturbance', 'd0', 0.004),
+]
+
+
+def retuned_value(value, if_zero):
+    """A valid value other than ``value``: an integer 3 more, a real half of it (``if_zero`` for 0)."""
+    if isinstance(value, int):
+        return value + 3
+    return 0.5 * value if value != 0.0 else if_zero
+
+
+LOADERS = {'controller': (load_mpc_settings, 'tank_mpc', 'controller.yaml'),
+           'estimator': (load_estimator_tuning, 'tank_estimator', 'estimator.yaml')}
+
+
+def package_file_value(which, parameter):
+    """The value of ``parameter`` in the package's file, read with plain YAML."""
+    _, package, name = LOADERS[which]
+    node = yaml.safe_load(package_config(package, name).read_text())['/**']['ros__parameters']
+    for part in parameter.split('.'):
+        node = node[part]
+    return node
+
+
+@pytest.mark.parametrize('which, parameter, attribute, if_zero', FILE_VALUES, ids=[v[1] for v in FILE_VALUES])
+def test_each_file_value_reaches_the_settings(tmp_path, which, parameter, attribute, if_zero):
+    """The loaded settings hold the package file's value (whatever it is tuned to), and a later
+    file that retunes it wins, the other values kept."""
+    load = LOADERS[which][0]
+    default = load()
+    assert getattr(default, attribute) == package_file_value(which, parameter)
+    retuned = retuned_value(getattr(default, attribute), if_zero)
+    *sections, leaf = parameter.split('.')
+    body = {leaf: retuned}
+    for section in reversed(sections):
+        body = {section: body}
+    override = tmp_path / 'retune.yaml'
+    override.write_text(yaml.safe_dump({'/**': {'ros__parameters': body}}))
+    _, package, name = LOADERS[which]
+    changed = load(package_config(package, name), override)
+    assert getattr(changed, attribute) == retuned
+    assert changed.replace(**{attribute: getattr(default, attribute)}) == default
+
+
+def test_package_values_are_consistent():
+    """What the package's tuning must satisfy, whatever its numbers: a horizon, weights that are
+    not both zero, rate bounds around 0, level bounds inside the tank, a time budget within a
+    sample, positive finite covariances."""
+    params, s, t = load_tank_parameters(), load_mpc_settings(), load_estimator_tuning()
+    s.check_against(params)
+    assert isinstance(s.N, int) and s.N >= 1
+    assert s.Q_x >= 0.0 and s.Q_u >= 0.0 and s.Q_x + s.Q_u > 0.0 and s.rho_1 >= 0.0 and s.rho_2 >= 0.0
+    assert s.dq_min < 0.0 < s.dq_max
+    assert 0.0 <= s.h_min < s.h_max <= params.h_max
+    assert 0.0 <= s.nmpc_time_budget <= params.T_s and 0.0 < s.nmpc_tol < 1.0 and 0.0 < s.lmpc_tol < 1.0
+    assert s.nmpc_max_iter >= 1 and s.lmpc_max_iter >= 1
+    values = (t.q_h, t.q_d, t.R, t.p0_h, t.p0_d)
+    assert all(math.isfinite(v) and v >= 0.0 for v in values) and t.R > 0.0 and math.isfinite(t.d0)
+    assert abs(t.d0) <= params.q_max
 
 
 def test_tank_parameters_round_trip():
