@@ -109,6 +109,19 @@ class FleetRun:
         self.child_facts: list[tuple[str, bool]] = []  # each child's interpreter, and whether it leads its own group
         self.start = self.end = None
         self.problems: dict[int, list[str]] | None = None
+        # the test's own measurement of the children over its window: CPU seconds per child at
+        # its start and end, resident memory [bytes] per child at its end
+        self.cpu_at: dict[str, list[float]] = {}
+        self.rss_at_end: list[int] = []
+
+    def measure(self, now: float) -> None:
+        """Read the children's CPU times at the window's start and end, their RSS at its end."""
+        children = [c for cs in self.children.values() for c in cs]
+        for edge, at in (("start", self.start), ("end", self.end)):
+            if edge not in self.cpu_at and now >= at:
+                self.cpu_at[edge] = [c.cpu_times().user + c.cpu_times().system for c in children]
+                if edge == "end":
+                    self.rss_at_end = [c.memory_info().rss for c in children]
 
     def alive(self) -> bool:
         return all(f.alive() for f in self.fleets.values())
@@ -216,6 +229,7 @@ def _watch(runs: list[FleetRun]) -> None:
         for r in runs:
             if time.monotonic() <= r.end + T_S / 2:
                 assert r.alive(), f"{type(r).__name__}: the fleet died during the window"
+                r.measure(time.monotonic())
         time.sleep(0.02)
 
 
@@ -274,7 +288,19 @@ def test_fleet_on_one_machine(fleet_runs):
     assert report["missed_samples"] == 0, report["missed_per_tank"]
     assert report["samples"] >= tanks * int(WINDOW / T_S)
     assert report["latency_s"]["p99"] < T_S / 2
-    assert report["cpu_per_tank_sample_ms"] > 0 and report["rss_per_tank_mb"] > 0
+    # The fleet's CPU and memory figures against the test's own psutil readings of the same
+    # children over its own window of the same steady running (the two windows are WINDOW and
+    # WINDOW + T_s long, seconds apart): CPU per second of the children within a factor of 1.5,
+    # RSS within 25 %, and the per-tank figures the totals divided as documented.
+    mine = {"cpu_cores": sum(b - a for a, b in zip(run.cpu_at["start"], run.cpu_at["end"])) / WINDOW,
+            "rss_total_mb": sum(run.rss_at_end) / 2 ** 20}
+    theirs = {"cpu_cores": report["cpu_s"] / report["duration_s"], "rss_total_mb": report["rss_total_mb"]}
+    print(f"fleet figures {theirs}, the test's own {mine}")
+    assert mine["cpu_cores"] / 1.5 <= theirs["cpu_cores"] <= 1.5 * mine["cpu_cores"], (theirs, mine)
+    assert theirs["rss_total_mb"] == pytest.approx(mine["rss_total_mb"], rel=0.25), (theirs, mine)
+    assert report["cpu_per_tank_sample_ms"] == pytest.approx(1e3 * report["cpu_s"] / (tanks * report["duration_s"] / T_S))
+    assert report["rss_per_tank_mb"] == pytest.approx(report["rss_total_mb"] / tanks)
+    assert sorted(report["rss_per_process_mb"]) == pytest.approx(sorted(r / 2 ** 20 for r in run.rss_at_end), rel=0.25)
     assert report["children_exit_codes"] == [0, 0], "the children stopped by themselves on SIGINT"
     print(f"fleet of {tanks}: latency p50 {report['latency_s']['p50'] * 1e3:.1f} ms, p99 "
           f"{report['latency_s']['p99'] * 1e3:.1f} ms, CPU {report['cpu_per_tank_sample_ms']:.1f} ms per tank-sample, "
