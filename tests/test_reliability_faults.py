@@ -127,13 +127,17 @@ def test_controller_killed_plant_goes_failsafe(stack_factory):
 
     # Every command the controller sent, one per sample from sample 0 on: the plant never went
     # on without one before the kill (a timeout is logged with its sample time, at most 1/s).
-    # The last one the plant got is the sample before its first timeout; the probe may have
-    # one more, published as the SIGKILL came (it reached one reader, not the other).
-    commands = stack.flows()
+    # The last one the plant got is the sample before its first timeout. The probe has each of
+    # them (the controller's writer numbers its messages 1, 2, ...: no gap, none lost) and may
+    # have one more, published as the SIGKILL came (it reached one reader, not the other):
+    # then that one is the writer's next number after the plant's last.
+    received = stack.probe.received("/tank/inlet_flow")
+    commands = [r.msg.data for r in received]
+    assert [r.sequence for r in received] == list(range(1, len(received) + 1)), [r.sequence for r in received]
     timeouts = [float(t) for t in re.findall(r"no command within \S+ s at t = (\S+) s", stack.processes["plant"].output())]
     assert timeouts, "the plant went on without a command after the kill and said so"
     last = round(timeouts[0] / T_S) - 1  # the sample of the plant's last command
-    assert last in (len(commands) - 1, len(commands) - 2), (last, len(commands), timeouts)
+    assert len(commands) - 1 - last in (0, 1), (last, len(commands), timeouts)
 
     plant = stack.plant_samples()
     assert [int(s["sample"]) for s in plant] == list(range(len(plant)))
@@ -181,8 +185,10 @@ def test_solver_failure_falls_back(stack_factory):
             assert s["level"] == WARN and s["message"] == s["status"], s
     assert int(samples[-1]["fallbacks"]) >= 20
     assert statuses[-3:] == ["optimal"] * 3, statuses
-    # an input every sample, none unsafe
-    assert len(stack.flows()) >= stack.samples() - 1
+    # an input every sample (the last sample's may still be on its way), none lost, none unsafe
+    received = stack.probe.received("/tank/inlet_flow")
+    assert [r.sequence for r in received] == list(range(1, len(received) + 1)), [r.sequence for r in received]
+    assert len(received) >= stack.samples() - 1
     assert_flows_safe(stack.flows(), initial=Q_0)
     assert "no command within" not in stack.processes["plant"].output()
 

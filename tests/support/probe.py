@@ -2,7 +2,8 @@
 
 Its own Context on the test's ROS domain (not the default context, no signal handlers),
 spun in a background thread; it publishes, subscribes (keeping every message with its
-wall receipt time), reads /diagnostics statuses, calls services and sets parameters.
+wall receipt time and its writer's sequence number), reads /diagnostics statuses, calls
+services and sets parameters.
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ from rclpy.qos import QoSProfile
 from rclpy.signals import SignalHandlerOptions
 
 from support.processes import DOMAIN_VARIABLES
+from tank_plant.ros.delivery import WithMessageInfo
 from tank_plant.ros.names import DATA_QOS
 
 #: Seconds a client waits for its first reply before it sends the request again (:meth:`Probe.call`).
@@ -35,6 +37,9 @@ FIRST_REPLY_WAIT = 3.0
 class Received:
     wall: float  # time.monotonic() at receipt [s]
     msg: Any
+    #: the writer's sequence number of the message (1, 2, ... per publisher: a gap is a lost
+    #: message); 0 where the rmw gives none
+    sequence: int = 0
 
 
 class Probe:
@@ -107,15 +112,15 @@ class Probe:
             if callback:
                 self.callbacks.setdefault(topic, []).append(callback)
 
-        def on_message(msg, topic=topic):
+        def on_message(msg, info, topic=topic):
             with self.lock:
-                self.inbox[topic].append(Received(time.monotonic(), msg))
+                self.inbox[topic].append(Received(time.monotonic(), msg, info.get("publication_sequence_number") or 0))
                 callbacks = list(self.callbacks.get(topic, ()))
             for cb in callbacks:
                 cb(msg)
 
         qos = QoSProfile(depth=10000, reliability=qos.reliability, durability=qos.durability, history=qos.history)
-        sub = self.node.create_subscription(msg_type, topic, on_message, qos)
+        sub = self.node.create_subscription(msg_type, topic, WithMessageInfo(on_message), qos)
         self.subscriptions[topic] = sub
         return sub
 
