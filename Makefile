@@ -1,5 +1,5 @@
 # Tank MPC stack - developer / CI entry points.
-#   make setup   create $(VENV) and install pinned deps + the 4 packages (editable)
+#   make setup   create $(VENV), install pinned deps + the 4 packages (editable), compile the solvers
 #   make test    run the pytest suite: real-time tests, the others beside them under SCHED_IDLE
 #   make run     run the paper scenario (writes results/); extra args: make run ARGS="..."
 #   make colcon  colcon build of the 4 ament_python packages into build/ and install/
@@ -30,9 +30,12 @@ $(STAMP): requirements.txt constraints.txt $(SETUP_PYS)
 	touch $@
 
 # The packages' byte code, written once: with PYTHONDONTWRITEBYTECODE set (as in CI), every node
-# process would otherwise compile them again at each start.
+# process would otherwise compile them again at each start. The controllers' compiled solvers,
+# built into the per-user cache (about 3 s once, 1 s to find them there), so that the first run
+# solves with them.
 setup: $(STAMP)
 	@$(PY) -m compileall -q $(foreach p,$(PACKAGES),$(p)/$(p)) tests
+	@$(PY) -m tank_mpc.build_solvers
 
 run: setup
 	$(PY) -m tank_bringup_scripts.main_job $(ARGS)

@@ -90,8 +90,8 @@ def compiled_nmpc(params: TankParameters, settings: MPCSettings, solver: str) ->
     the controllers built for the measurements load it at once; what serves it."""
     start = time.perf_counter()
     nmpc = NMPC(params, settings, solver=solver)
-    compiled = nmpc.wait_compiled()
-    return {"solver": nmpc.solver_name, "compiled": compiled, "note": nmpc.solver_note,
+    nmpc.wait_compiled()
+    return {"solver": nmpc.solver_name, "compiled": nmpc.compiled, "note": nmpc.solver_note,
             "max_iterations": nmpc.max_iterations, "build_and_compile_s": time.perf_counter() - start}
 
 

@@ -57,7 +57,8 @@ def scale(mode: str, solver: str, horizons: Sequence[int], scenario: Scenario, p
         served = {}
         if mode == "nmpc":  # build (and compile) before the run is timed; note what serves N
             nmpc = NMPC(params, settings.replace(N=N), solver=solver)
-            served = {"served_by": nmpc.solver_name, "compiled": nmpc.wait_compiled()}
+            nmpc.wait_compiled()
+            served = {"served_by": nmpc.solver_name, "compiled": nmpc.compiled}
         result = run_closed_loop(mode, scenario, params, settings.replace(N=N), tuning, nmpc_solver=solver)
         per_n[str(N)] = summary(result.solve_time, failures=int(np.count_nonzero(~result.success)), **served)
     medians = [per_n[str(N)]["median"] for N in horizons]

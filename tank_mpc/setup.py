@@ -22,6 +22,7 @@ setup(
     entry_points={
         'console_scripts': [
             'controller = tank_mpc.controller_node:main',
+            'build_solvers = tank_mpc.build_solvers:main',
         ],
     },
 )

@@ -24,7 +24,7 @@ pytestmark = pytest.mark.ros
 EXECUTABLES = {
     "tank_plant": {"plant"},
     "tank_estimator": {"estimator"},
-    "tank_mpc": {"controller"},
+    "tank_mpc": {"controller", "build_solvers"},
     "tank_bringup_scripts": {"simulate", "run", "report", "compare", "reference_publisher", "recorder", "fleet"},
 }
 

@@ -48,6 +48,12 @@ class RecedingHorizonController(ABC):
         if plan is not None and plan.shape == (self.N,):
             self._last_plan = np.array(plan, dtype=float)
 
+    def wait_compiled(self, timeout: float | None = None) -> bool:
+        """Wait (at most ``timeout`` s) until every function of this controller that can be
+        compiled (:mod:`tank_mpc.compiled`) runs compiled: True then, False if one runs
+        in-process (no compiler, or still compiling at the timeout). None here."""
+        return True
+
     def reset(self) -> None:
         """Forget the warm start and the previous plan."""
         self._last_plan = None

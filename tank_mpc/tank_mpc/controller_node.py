@@ -42,6 +42,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+from tank_mpc.controllers import wait_compiled
 from tank_mpc.nmpc import SOLVERS, SQP_MAX_HORIZON
 from tank_mpc.reference import MAX_TRAJECTORY_BYTES, MAX_TRAJECTORY_POINTS, ReferenceProfile, trajectory_profile
 from tank_mpc.schedule import WallSampleSchedule
@@ -97,6 +98,12 @@ class ControllerNode(Node):
         self.supervisor = ControllerSupervisor(
             self.tank, MPCSettings.from_mapping(values, source="controller parameters"), values["mode"],
             values["nmpc.solver"], values["estimate_timeout"])
+        # The first sample solves with the compiled solvers (at once from the cache that
+        # `make setup` fills; else after compiling them, a few seconds once per machine).
+        started = time.monotonic()
+        in_process = wait_compiled(self.supervisor.controllers)
+        self.get_logger().info(f"solvers loaded in {time.monotonic() - started:.2f} s"
+                               + (f"; in-process: {', '.join(in_process)}" if in_process else ""))
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self.pub_flow = self.create_publisher(Float64, Topics.INLET_FLOW, DATA_QOS)

@@ -1,6 +1,8 @@
 """Building the controllers of the modes (:mod:`tank_plant.modes`): the one place that
-maps a mode's name to its class."""
+maps a mode's name to its class; waiting until their solvers run compiled."""
 from __future__ import annotations
+
+from collections.abc import Mapping
 
 from tank_mpc.base import RecedingHorizonController
 from tank_mpc.lmpc import LMPC
@@ -30,3 +32,9 @@ def make_controllers(params: TankParameters, settings: MPCSettings,
                      nmpc_solver: str = "sqp") -> dict[str, RecedingHorizonController]:
     """One controller per mode, so a switch or a fallback needs no build."""
     return {mode: make_controller(mode, params, settings, nmpc_solver) for mode in MODES}
+
+
+def wait_compiled(controllers: Mapping[str, RecedingHorizonController], timeout: float | None = None) -> list[str]:
+    """Wait until every controller's solver functions run compiled (each at most ``timeout``
+    s); the modes whose solver still runs in-process (no C compiler, or a compile failed)."""
+    return [mode for mode, controller in controllers.items() if not controller.wait_compiled(timeout)]

@@ -126,6 +126,10 @@ class LTVMPC(RecedingHorizonController):
         self._x_warm = np.zeros(n)
         self._y_warm = np.zeros(ROWS_PER_STAGE * N)
 
+    def wait_compiled(self, timeout: float | None = None) -> bool:
+        """The QP data function is compiled (or found in the cache) at construction."""
+        return isinstance(self._fn, CompiledFunction)
+
     # -- constant structure ----------------------------------------------------------------
     def _cost_matrix(self) -> sp.csc_matrix:
         """Upper triangle of P (scaled): 2*Q_x on x_1..x_{N-1}, 2*Q_u on the input

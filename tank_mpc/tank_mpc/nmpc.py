@@ -529,11 +529,12 @@ class NMPC(RecedingHorizonController):
         self._compiled = build(source)
 
     def wait_compiled(self, timeout: float | None = None) -> bool:
-        """Wait until the compiled sqp solver is loaded (True) or known unavailable (False)."""
+        """Wait until the compiled sqp solver is loaded (True) or known unavailable (False);
+        True for fatrop and ipopt, which have nothing to compile."""
         if self._compiling is not None:
             self._compiling.join(timeout)
             self._adopt_compiled()
-        return isinstance(self._fn, CompiledFunction)
+        return self._fn is None or isinstance(self._fn, CompiledFunction)
 
     @property
     def compiled(self) -> bool:
