@@ -1,7 +1,7 @@
 """The same NMPC problem set up in do-mpc with its default IPOPT, for comparison.
 
 Model: ``do_mpc.model.Model('discrete')`` with the NMPC's design model,
-:func:`tank_mpc.nmpc.design_step` (Euler with the same smooth level floor), states ``h`` and
+:func:`tank_mpc.nmpc_model.design_step` (Euler with the same smooth level floor), states ``h`` and
 ``u_last`` (the previous input, so the rate bounds can be written; do-mpc's
 constraints cannot see ``u_prev``), input ``q``, time-varying parameters ``r``
 (the reference preview) and ``d`` (the disturbance estimate, held over the
@@ -30,7 +30,7 @@ import numpy as np
 
 from bench.problems import Problem
 from tank_mpc.settings import MPCSettings
-from tank_mpc.nmpc import design_step
+from tank_mpc.nmpc_model import design_step
 from tank_plant.model import TankParameters
 
 with warnings.catch_warnings():

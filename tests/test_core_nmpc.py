@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from tank_mpc.compiled import COMPILER_ENV
-from tank_mpc.nmpc import BUDGET_FILL, NMPC, SQP_MAX_HORIZON, design_level, design_step, stable_level
+from tank_mpc.nmpc import BUDGET_FILL, NMPC, SQP_MAX_HORIZON
+from tank_mpc.nmpc_model import design_level, design_step, stable_level
 from tank_mpc.settings import load_mpc_settings
 from tank_plant.model import euler_step, load_tank_parameters
 

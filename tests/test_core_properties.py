@@ -114,7 +114,7 @@ def test_nmpc_first_move_equals_ipopt(nmpc, ipopt):
     d in [-0.05, 0.05], empty tank included. (With the hard level floor of the Euler
     model the nearly empty tank's NLP had optima on the floor's kink, where IPOPT hit
     its iteration limit and the two solvers returned different points; the smooth floor
-    of tank_mpc.nmpc.design_level removed both.)"""
+    of tank_mpc.nmpc_model.design_level removed both.)"""
     outcomes, both, mismatches, sqp_ok = compare_with_ipopt(nmpc, ipopt, levels, references, 250)
     failed = [f'x0={data[0]!r} u_prev={data[1]!r} d={data[2]!r} r={data[3]}: sqp {a.solver_status}, ipopt {b.solver_status}'
               for data, a, b in outcomes if not (a.success and b.success)]

@@ -241,6 +241,7 @@ BAD_FILES = [
     ("controller", {"mpc": {"horizon": "ten"}}, "mpc.horizon"),
     ("controller", {"mpc": {"level_max": TANK.h_max + 0.5}}, "mpc.level_max"),
     ("controller", {"mode": "pid"}, "mode"),
+    ("controller", {"lmpc": {"solver_options": "{sigmaa: 1.0}"}}, "lmpc.solver_options: OSQP has no option 'sigmaa'"),
     ("controller", {"tank": {"inlet_flow_min": 2 * TANK.q_max}}, "tank.inlet_flow_min"),
     ("controller", {"sample_time": 0.0}, "sample_time"),
     ("estimator", {"sample_time": -2.0}, "sample_time"),

@@ -10,6 +10,7 @@ from tank_estimator.filters import EstimatorTuning, load_estimator_tuning
 from tank_estimator.mhe import MHESettings
 from tank_mpc.reference import ReferenceProfile
 from tank_mpc.settings import MPCSettings, load_mpc_settings
+from tank_mpc.solver_options import nmpc_pass_through
 from tank_plant.model import TankParameters, default_tank_file, load_tank_parameters
 from tank_plant.params import ParameterFileError, package_config, read_parameter_file, read_parameter_files, require
 
@@ -96,6 +97,7 @@ def load_configuration(args: argparse.Namespace) -> Configuration:
     settings = load_mpc_settings(*files["controller"]).replace(
         **{k: v for k, v in (("N", args.horizon), ("Q_x", args.q_x), ("Q_u", args.q_u)) if v is not None})
     settings.check_against(params)
+    nmpc_pass_through(settings, getattr(args, "nmpc_solver", "sqp"))
     tuning = load_estimator_tuning(*files["estimator"])
     estimator_values, source = read_parameter_files(files["estimator"]), ", ".join(files["estimator"])
     estimator = args.estimator or require(estimator_values, "estimator.method", str, source)

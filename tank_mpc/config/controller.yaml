@@ -20,9 +20,11 @@
       max_iterations: 100             # capped so that a solve fits the time budget
       tolerance: 1.0e-10
       time_budget: 0.0                # longest a solve may take [s]; 0: sample_time/2
+      solver_options: "{}"            # CasADi options of nmpc.solver's plugin, a YAML mapping in a string (docs/nmpc.md)
     lmpc:
       max_iterations: 20000
       tolerance: 1.0e-6               # ADMM tolerance; the solution is then polished (exact active set)
+      solver_options: "{}"            # OSQP settings (LMPC and LTV), a YAML mapping in a string (docs/nmpc.md)
     mode: nmpc                        # nmpc | lmpc, switch at run time: ros2 param set /tank/controller mode lmpc
     estimate_timeout: 5.0             # an estimate older than this [s] is stale: safe input, ERROR
     estimate_wait: 0.5                # wall seconds a sample waits for its estimate

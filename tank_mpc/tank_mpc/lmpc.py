@@ -36,7 +36,8 @@ import scipy.sparse as sp
 
 from tank_mpc.base import RecedingHorizonController
 from tank_mpc.cost import horizon_cost, weights
-from tank_mpc.settings import OSQP_RHO, MPCSettings, MPCSolution, osqp_options
+from tank_mpc.settings import MPCSettings, MPCSolution
+from tank_mpc.solver_options import osqp_options
 from tank_plant.model import LinearModel, TankParameters, linearise
 
 
@@ -72,10 +73,11 @@ class LMPC(RecedingHorizonController):
         self._rows_per_stage = 6
         self._P = sp.triu(P, format="csc")
         self._A = (A.tocsc() @ sp.diags(scale)).tocsc()
+        self._osqp_options = osqp_options(st)
         self._solver = osqp.OSQP()
         self._solver.setup(
             self._P, np.zeros(n), self._A, np.zeros(len(rows)), np.zeros(len(rows)),
-            **osqp_options(st),
+            **self._osqp_options,
         )
         self._templates(params)
 
@@ -127,7 +129,7 @@ class LMPC(RecedingHorizonController):
         return np.array(dx) + m.h_L
 
     def _reset_solver(self) -> None:
-        self._solver.update_settings(rho=OSQP_RHO)  # forget the rho adapted to earlier problems
+        self._solver.update_settings(rho=self._osqp_options["rho"])  # forget the rho adapted to earlier problems
         self._solver.warm_start(x=np.zeros(3 * self.N), y=np.zeros(self._A.shape[0]))
 
     def _vectors(self, x0: float, u_prev: float, d: float, r: np.ndarray) -> tuple[np.ndarray, ...]:

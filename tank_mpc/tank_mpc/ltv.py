@@ -57,7 +57,8 @@ import scipy.sparse as sp
 
 from tank_mpc.base import RecedingHorizonController
 from tank_mpc.compiled import CompiledFunction, InProcessFunction, load_or_in_process
-from tank_mpc.settings import OSQP_RHO, MPCSettings, MPCSolution, osqp_options
+from tank_mpc.settings import MPCSettings, MPCSolution
+from tank_mpc.solver_options import osqp_options
 from tank_plant.model import TankParameters, euler_step
 
 #: Rows of the QP per stage: dynamics, rate, level >=, level <=, input bound, slack >= 0.
@@ -115,10 +116,11 @@ class LTVMPC(RecedingHorizonController):
         self._r = slice(SAMPLE_DATA, SAMPLE_DATA + N)
         self._plan = self._data[SAMPLE_DATA + N:]  # a view: the plan is written in place
         self._Ax, self._qv, self._lv, self._uv, self._lin, self._scalars = self._fn.outputs
+        self._osqp_options = osqp_options(st)
         self._solver = osqp.OSQP()
         self._solver.setup(
             self._P, self._q_template.copy(), self._A, self._l_template.copy(), self._u_template.copy(),
-            **osqp_options(st),
+            **self._osqp_options,
         )
         self._planned = False  # the plan buffer holds the optimal inputs of the last successful solve
         self._linearised = False  # the linearisation buffer holds a sample's
@@ -260,7 +262,7 @@ class LTVMPC(RecedingHorizonController):
     def _reset_solver(self) -> None:
         self._planned = False
         self._warm = False
-        self._solver.update_settings(rho=OSQP_RHO)  # forget the rho adapted to earlier problems
+        self._solver.update_settings(rho=self._osqp_options["rho"])  # forget the rho adapted to earlier problems
         self._solver.warm_start(x=np.zeros(self._A.shape[1]), y=np.zeros(self._A.shape[0]))
 
     def nominal_inputs(self, u_prev: float) -> np.ndarray:

@@ -20,17 +20,17 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from tank_mpc.solver_options import LMPC_PARAMETER, NMPC_PARAMETER, check_osqp_options, parse_solver_options
 from tank_plant.model import TankParameters
 from tank_plant.params import load_config
 from tank_plant.table import SettingsTable, setting
 
-#: Tolerance with which a returned input may touch its bounds before it is clipped [m^3/s].
-BOUND_TOLERANCE = 1e-9
 #: Tolerances of the solvers lie in [TOLERANCE_MIN, TOLERANCE_MAX].
 TOLERANCE_MIN, TOLERANCE_MAX = 1e-14, 0.5
 
@@ -67,6 +67,11 @@ class MPCSettings(SettingsTable):
                               minimum=TOLERANCE_MIN, maximum=TOLERANCE_MAX)
     nmpc_time_budget: float = setting("nmpc.time_budget", "longest an NMPC solve may take; 0: sample_time/2",
                                       "s", minimum=0.0, default=0.0)
+    nmpc_solver_options: str = setting(NMPC_PARAMETER, "CasADi options of the NMPC's solver (the nlpsol plugin of "
+                                       "nmpc.solver) over the defaults, a YAML mapping in a string, e.g. "
+                                       "\"{max_iter_ls: 5}\"", kind=str, default="{}")
+    lmpc_solver_options: str = setting(LMPC_PARAMETER, "OSQP settings of the LMPC and LTV-MPC over the defaults, "
+                                       "a YAML mapping in a string, e.g. \"{sigma: 1.0e-7}\"", kind=str, default="{}")
 
     def __post_init__(self) -> None:
         self.check_table()
@@ -79,6 +84,20 @@ class MPCSettings(SettingsTable):
             )
         if not self.h_min < self.h_max:
             raise ValueError(f"0 <= mpc.level_min < mpc.level_max is required, got [{self.h_min}, {self.h_max}]")
+        parse_solver_options(self.nmpc_solver_options, NMPC_PARAMETER)  # its names: by the NMPC's solver
+        check_osqp_options(parse_solver_options(self.lmpc_solver_options, LMPC_PARAMETER))
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any], source: str = "parameters") -> "MPCSettings":
+        """As :meth:`SettingsTable.from_mapping`; solver options written as a YAML mapping
+        rather than a string (which ROS would drop) are refused."""
+        for name in values:
+            for parameter in (NMPC_PARAMETER, LMPC_PARAMETER):
+                if name.startswith(parameter + "."):
+                    raise ValueError(f"{name}: write {parameter} as a YAML mapping in a string, e.g. "
+                                     f"{parameter}: \"{{{name.split('.', 2)[2]}: ...}}\" (ROS parameters cannot be "
+                                     f"mappings)")
+        return super().from_mapping(values, source)
 
     def check_against(self, params: TankParameters) -> None:
         """Rules that involve the tank: the level bounds lie inside the tank, the
@@ -91,22 +110,6 @@ class MPCSettings(SettingsTable):
     def time_budget(self, params: TankParameters) -> float:
         """The NMPC's time budget [s]: ``nmpc_time_budget``, by default (0) T_s/2."""
         return params.T_s / 2.0 if self.nmpc_time_budget == 0.0 else float(self.nmpc_time_budget)
-
-
-#: OSQP's step size rho at setup and after reset() (OSQP's default).
-OSQP_RHO = 0.1
-#: OSQP adapts rho every this many iterations (25 left an LTV problem unsolved after 20 000): a fixed count, where OSQP's default (0)
-#: adapts after a fraction of its measured setup time, which makes the iterations, and so
-#: the solution returned at the iteration limit, depend on the machine's load.
-OSQP_ADAPTIVE_RHO_INTERVAL = 50
-
-
-def osqp_options(settings: "MPCSettings") -> dict[str, Any]:
-    """The OSQP settings of the LMPC and the LTV MPC: tolerances and iteration limit of
-    ``settings``, polished, warm-started, rho adapted at a fixed interval (deterministic)."""
-    return dict(verbose=False, eps_abs=settings.lmpc_tol, eps_rel=settings.lmpc_tol, max_iter=settings.lmpc_max_iter,
-                polishing=True, warm_starting=True, adaptive_rho=True, rho=OSQP_RHO,
-                adaptive_rho_interval=OSQP_ADAPTIVE_RHO_INTERVAL)
 
 
 def load_mpc_settings(*paths: str | os.PathLike[str]) -> MPCSettings:
