@@ -20,6 +20,7 @@ import numpy as np
 import psutil
 import yaml
 
+from tank_bringup_scripts.latency import judge_latencies
 from tank_bringup_scripts.scenario import paper_scenario
 from tank_plant.model import load_tank_parameters
 from tank_plant.modes import MODES
@@ -163,20 +164,6 @@ class Observer:
         self.rclpy.try_shutdown(context=self.context)
 
 
-def loop_latencies(levels: list[float], flows: list[float], window: float) -> tuple[list[float], int]:
-    """Latency from each measurement to the first flow after it (within ``window``
-    seconds), and how many measurements got no flow in time (missed deadlines)."""
-    flows = np.asarray(flows)
-    latencies, missed = [], 0
-    for t in levels:
-        later = flows[(flows > t) & (flows <= t + window)]
-        if later.size:
-            latencies.append(float(later[0] - t))
-        else:
-            missed += 1
-    return latencies, missed
-
-
 def _params_file(directory: Path, sample_time: float) -> Path:
     path = directory / "bench.yaml"
     path.write_text(yaml.safe_dump({"/**": {"ros__parameters": {"sample_time": sample_time}}}))
@@ -207,9 +194,11 @@ def realtime_loop(domain: int, work: Path) -> dict:
         observer.close()
     published, arrivals = observer.published["/tank"], observer.arrivals["/tank"]
     levels = [t for t in published["level"] if t <= window_end]
-    latencies, missed = loop_latencies(levels, published["inlet_flow"], LATENCY_SAMPLE_TIME / 2)
-    at_observer, _ = loop_latencies([t for t in arrivals["level"] if t <= window_end], arrivals["inlet_flow"],
-                                    LATENCY_SAMPLE_TIME / 2)
+    deadline = LATENCY_SAMPLE_TIME / 2
+    latencies, late = judge_latencies(levels, published["inlet_flow"], deadline, deadline)
+    missed = len(late)
+    at_observer, _ = judge_latencies([t for t in arrivals["level"] if t <= window_end], arrivals["inlet_flow"],
+                                     deadline, deadline)
     flows = [t for t in published["inlet_flow"] if t <= window_end]
     jitter_plant = np.abs(np.diff(levels) - LATENCY_SAMPLE_TIME)
     jitter_controller = np.abs(np.diff(flows) - LATENCY_SAMPLE_TIME)

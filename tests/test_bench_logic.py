@@ -5,17 +5,20 @@ import math
 import pytest
 
 from bench.report import Target, attach_targets, targets
-from bench.ros_bench import loop_latencies
 from bench.scaling import growth_exponent, local_exponents
 from bench.timing import RESCUE_STATUS, SolveRecord, median_ratios, summary
+from tank_bringup_scripts.latency import judge_latencies
 
 
 def test_loop_latencies_take_the_first_flow_within_the_window_and_count_the_rest_missed():
     levels = [0.0, 1.0, 2.0]
     flows = [0.003, 0.004, 1.2, 2.06]  # the third level's flow comes after the 0.05 s window
-    latencies, missed = loop_latencies(levels, flows, window=0.05)
+    latencies, missed = judge_latencies(levels, flows, deadline=0.05, horizon=0.05)
     assert latencies == pytest.approx([0.003])
-    assert missed == 2
+    assert [t for t, _ in missed] == [1.0, 2.0]
+    latencies, missed = judge_latencies(levels, flows, deadline=0.05, horizon=0.5)  # the fleet's: late, recorded
+    assert latencies == pytest.approx([0.003, 0.2, 0.06])
+    assert [(t, what) for t, what in missed] == [(1.0, "flow 0.200 s after the level"), (2.0, "flow 0.060 s after the level")]
 
 
 def test_median_ratios_of_two_records():

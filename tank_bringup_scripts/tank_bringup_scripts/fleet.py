@@ -37,7 +37,6 @@ until SIGINT or SIGTERM.
 from __future__ import annotations
 
 import argparse
-import bisect
 import json
 import math
 import os
@@ -50,6 +49,7 @@ from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 
+from tank_bringup_scripts.latency import judge_latencies
 from tank_bringup_scripts.run import DEFAULT_DOMAIN_ID, Stack, stack_environment
 from tank_plant.modes import MODES
 from tank_plant.ros.delivery import WithMessageInfo
@@ -211,15 +211,8 @@ def judge_window(timing: TankTiming, start: float, end: float, T_s: float) -> Wi
     flows = sorted(timing.flows)
     deadline = DEADLINE_FRACTION * T_s
     inside = [t for t in levels if start <= t < end]
-    latencies, missed = [], []
-    for t in inside:
-        i = bisect.bisect_right(flows, t)
-        if i < len(flows) and flows[i] - t < T_s:
-            latencies.append(flows[i] - t)
-            if flows[i] - t > deadline:
-                missed.append((t - start, f"flow {flows[i] - t:.3f} s after the level"))
-        else:
-            missed.append((t - start, f"no flow within {T_s} s of the level"))
+    latencies, late = judge_latencies(inside, flows, deadline, T_s)
+    missed = [(t - start, what) for t, what in late]
     due = []  # when the levels that never came were due
     for a, b in zip(levels, levels[1:]):
         if b - a > GAP_FACTOR * T_s:
