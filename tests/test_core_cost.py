@@ -25,9 +25,14 @@ def spec_cost(x0, u_prev, r, inputs, levels, slacks, st=SETTINGS):
 
 
 def random_sample(rng):
-    """x0, u_prev, d, r and a trajectory (inputs, levels, slacks), not necessarily feasible."""
-    return (rng.uniform(0, 2), rng.uniform(0, 0.1), rng.uniform(-0.05, 0.05), rng.uniform(0, 2, N),
-            rng.uniform(0, 0.1, N), rng.uniform(-0.2, 2.2, N), rng.uniform(0, 0.3, N))
+    """x0, u_prev, d, r of a sample."""
+    return rng.uniform(0.05, 1.95), rng.uniform(0, 0.1), rng.uniform(-0.02, 0.02), rng.uniform(0, 2, N)
+
+
+def violation(levels, st=SETTINGS):
+    """The slacks s_1..s_N that the optimum has: the levels' violation of the soft bounds."""
+    levels = np.asarray(levels)
+    return np.maximum(0.0, np.maximum(st.h_min - levels, levels - st.h_max))
 
 
 def test_stage_cost_is_the_spec_formula():
@@ -41,23 +46,32 @@ def test_stage_cost_is_the_spec_formula():
 
 @pytest.mark.parametrize("solver", ["sqp", "fatrop"])
 def test_nmpc_objective_is_the_spec_formula(solver):
-    """The objective of each NLP form (interleaved for sqp and ipopt, optimal-control form for fatrop)."""
+    """The optimal cost each NLP form reports (interleaved for sqp and ipopt, optimal-control
+    form for fatrop) is the SPEC cost of its plan. fatrop's interior point returns slacks
+    down to -1e-8 (within its bound tolerance), worth rho_1*N*1e-8 in the cost."""
     nmpc = NMPC(PARAMS, SETTINGS, solver=solver)
+    slack_error = {"sqp": 1e-10, "fatrop": SETTINGS.rho_1 * N * 1e-8}[solver]
     rng = np.random.default_rng(RNG_SEED)
-    for _ in range(50):
-        x0, u_prev, d, r, inputs, levels, slacks = random_sample(rng)
-        assert nmpc.objective(x0, u_prev, d, r, inputs, levels, slacks) == pytest.approx(
-            spec_cost(x0, u_prev, r, inputs, levels, slacks), rel=1e-12)
+    for _ in range(30):
+        x0, u_prev, d, r = random_sample(rng)
+        nmpc.reset()
+        solution = nmpc.solve(x0, u_prev, d, r)
+        assert solution.success, solution.solver_status
+        levels = solution.levels[1:]
+        assert solution.cost == pytest.approx(spec_cost(x0, u_prev, r, solution.inputs, levels, violation(levels)),
+                                              rel=1e-8, abs=slack_error)
 
 
 def test_lmpc_quadratic_program_is_the_spec_formula():
-    """1/2 v'Pv + q'v is the SPEC cost up to a constant of the sample: equal differences
-    between any two trajectories, for any sample."""
+    """1/2 v'Pv + q'v (OSQP's optimal objective) is the SPEC cost of the plan less that of
+    v = 0 (levels h_L, inputs 0, no slack): J(v) - J(0), for any sample."""
     lmpc = LMPC(PARAMS, SETTINGS)
     rng = np.random.default_rng(RNG_SEED)
-    for _ in range(50):
-        x0, u_prev, d, r, *a = random_sample(rng)
-        b = random_sample(rng)[4:]
-        qp = lmpc.qp_objective(x0, u_prev, d, r, *a) - lmpc.qp_objective(x0, u_prev, d, r, *b)
-        spec = spec_cost(x0, u_prev, r, *a) - spec_cost(x0, u_prev, r, *b)
-        assert qp == pytest.approx(spec, rel=1e-10, abs=1e-9)
+    zero = (np.zeros(N), np.full(N, PARAMS.h_L), np.zeros(N))
+    for _ in range(30):
+        x0, u_prev, d, r = random_sample(rng)
+        solution = lmpc.solve(x0, u_prev, d, r)
+        assert solution.success, solution.solver_status
+        levels = solution.levels[1:]
+        spec = spec_cost(x0, u_prev, r, solution.inputs, levels, violation(levels)) - spec_cost(x0, u_prev, r, *zero)
+        assert solution.cost == pytest.approx(spec, rel=1e-8, abs=1e-9)

@@ -47,7 +47,8 @@ def test_linearisation_is_the_euler_model_and_its_jacobians(params, settings, x0
     N = settings.N
     rng = np.random.default_rng(int(1000 * x0))
     ubar = rng.uniform(params.q_min, params.q_max, N)
-    lin = LTVMPC(params, settings).linearise(x0, ubar, d)
+    xbar_1, A, B = (np.asarray(v).ravel() for v in euler_linearisation(params, N)(x0, ubar, d))
+    lin = {"xbar": np.concatenate(([x0], xbar_1)), "A": A, "B": B}
     xbar = [x0]
     for u in ubar:
         xbar.append(float(euler_step(xbar[-1], float(u), d, params)))
@@ -110,18 +111,21 @@ def test_qp_structure_is_fixed_and_values_are_the_jacobians(params, settings):
 
 
 def test_nominal_inputs_shift_the_last_plan_and_hold_after_reset(params, settings):
+    """ubar as the sample linearised along it (last_linearisation): u_{-1} held at the first
+    sample and after reset(), else the last plan shifted by one sample."""
     N = settings.N
     c = LTVMPC(params, settings)
-    assert np.array_equal(c.nominal_inputs(0.03), np.full(N, 0.03))  # first sample: u_{-1} held
-    solution = c.solve(0.4, params.q_L, 0.0, 1.6)
+    assert c.last_linearisation == {}
+    solution = c.solve(0.4, 0.03, 0.0, 1.6)
     assert solution.success
-    ubar = c.nominal_inputs(solution.u)
+    assert np.array_equal(c.last_linearisation['ubar'], np.full(N, 0.03))  # first sample: u_{-1} held
+    c.solve(0.41, solution.u, 0.0, 1.6)
+    ubar = c.last_linearisation['ubar']
     assert ubar[:-1] == pytest.approx(solution.inputs[1:], abs=1e-12)
     assert ubar[-1] == pytest.approx(solution.inputs[-1], abs=1e-12)
-    c.solve(0.41, solution.u, 0.0, 1.6)
-    assert np.array_equal(c.last_linearisation['ubar'], ubar)
     c.reset()
-    assert np.array_equal(c.nominal_inputs(0.02), np.full(N, 0.02))
+    c.solve(0.41, 0.02, 0.0, 1.6)
+    assert np.array_equal(c.last_linearisation['ubar'], np.full(N, 0.02))
 
 
 def test_a_failed_solve_falls_back_and_holds_the_nominal(params, settings):
@@ -132,7 +136,8 @@ def test_a_failed_solve_falls_back_and_holds_the_nominal(params, settings):
     assert 'maximum iterations' in solution.solver_status
     lo, hi = feasible_interval(params.q_L, params, settings)
     assert lo <= solution.u <= hi
-    assert np.array_equal(c.nominal_inputs(0.01), np.full(N, 0.01))
+    c.solve(0.4, 0.01, 0.0, 1.6)
+    assert np.array_equal(c.last_linearisation['ubar'], np.full(N, 0.01))  # no plan after the failure: held
 
 
 def test_first_move_within_input_and_rate_bounds(params, settings):
@@ -173,7 +178,7 @@ def test_bad_input_is_rejected(params, settings):
         c.solve(math.nan, 0.05, 0.0, 0.4)
     with pytest.raises(ValueError, match='reference preview'):
         c.solve(0.4, 0.05, 0.0, np.ones(3))
-    assert c.nominal_inputs(0.05) == pytest.approx(np.full(settings.N, 0.05))  # nothing changed
+    assert c.last_linearisation == {}  # nothing changed: no sample linearised
 
 
 # -- closed loop on the paper's scenario ---------------------------------------------------

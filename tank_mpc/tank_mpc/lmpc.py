@@ -109,18 +109,6 @@ class LMPC(RecedingHorizonController):
         self._u_template = np.tile([0.0, st.dq_max, inf, st.h_max - m.h_L, p.q_max, inf], N)
         self._dyn_rows = np.arange(0, self._rows_per_stage * N, self._rows_per_stage)
 
-    def qp_objective(self, x0: float, u_prev: float, d: float, reference: np.ndarray, inputs: np.ndarray,
-                     levels: np.ndarray, slacks: np.ndarray) -> float:
-        """1/2 v'Pv + q'v of the QP at the trajectory ``inputs`` u_0..u_{N-1} [m^3/s],
-        ``levels`` x_1..x_N [m], ``slacks`` s_1..s_N [m] (J(v) - J(0), module docstring)."""
-        v = np.zeros(3 * self.N)
-        v[self._iu] = np.asarray(inputs, dtype=float) / self._scale[self._iu]
-        v[self._ix] = np.asarray(levels, dtype=float) - self.model.h_L
-        v[self._isl] = slacks
-        q = self._vectors(x0, u_prev, d, np.broadcast_to(np.asarray(reference, dtype=float), (self.N,)))[0]
-        P = self._P + sp.triu(self._P, k=1).T
-        return float(0.5 * v @ (P @ v) + q @ v)
-
     def predict(self, x0: float, inputs: np.ndarray, d: float) -> np.ndarray:
         m = self.model
         dx = [x0 - m.h_L]

@@ -98,12 +98,6 @@ class LTVMPC(RecedingHorizonController):
         n = VARIABLES_PER_STAGE * N
         self._iu, self._ix, self._isl = (np.arange(j, n, VARIABLES_PER_STAGE) for j in range(3))
         self.linearisation = euler_linearisation(params, N)
-        # The same function with one input vector (x_0, ubar, d) and one output vector
-        # (xbar, A, B), for :meth:`linearise`.
-        packed_in = ca.SX.sym("x0_ubar_d", N + 2)
-        packed_out = self.linearisation(packed_in[0], packed_in[1:N + 1].T, packed_in[N + 1])
-        self._packed_linearisation = ca.Function("euler_linearisation_packed", [packed_in],
-                                                 [ca.vertcat(*(v.T for v in packed_out))])
         self._q_span = params.q_max - params.q_min
         scale = np.ones(n)
         scale[self._iu] = self._q_span
@@ -264,18 +258,6 @@ class LTVMPC(RecedingHorizonController):
         self._warm = False
         self._solver.update_settings(rho=self._osqp_options["rho"])  # forget the rho adapted to earlier problems
         self._solver.warm_start(x=np.zeros(self._A.shape[1]), y=np.zeros(self._A.shape[0]))
-
-    def nominal_inputs(self, u_prev: float) -> np.ndarray:
-        """ubar of this sample: the last optimal inputs shifted by one sample, or u_{-1} held."""
-        if not self._planned:
-            return np.full(self.N, u_prev)
-        return np.append(self._plan[1:], self._plan[-1])
-
-    def linearise(self, x0: float, ubar: np.ndarray, d: float) -> dict[str, np.ndarray]:
-        """xbar_0..xbar_N, A_0..A_{N-1}, B_0..B_{N-1} along ``ubar`` from ``x0`` with ``d``."""
-        out = self._packed_linearisation(np.concatenate(([x0], ubar, [d]))).full().ravel()
-        xbar, A, B = out[: self.N], out[self.N: 2 * self.N], out[2 * self.N:]
-        return {"xbar": np.concatenate(([x0], xbar)), "ubar": np.asarray(ubar, dtype=float), "A": A, "B": B}
 
     @property
     def last_linearisation(self) -> dict[str, np.ndarray]:

@@ -175,16 +175,6 @@ class NMPC(RecedingHorizonController):
             self._build_nlpsol(cap)
 
     # -- solving -----------------------------------------------------------------------------
-    def objective(self, x0: float, u_prev: float, d: float, reference: Any, inputs: np.ndarray,
-                  levels: np.ndarray, slacks: np.ndarray) -> float:
-        """The NLP's objective at the trajectory ``inputs`` u_0..u_{N-1} [m^3/s], ``levels``
-        x_1..x_N [m], ``slacks`` s_1..s_N [m], for the sample's data."""
-        p = self.params
-        self._set_sample(x0, u_prev, d, np.broadcast_to(np.asarray(reference, dtype=float), (self.N,)))
-        v = (np.asarray(inputs, dtype=float) - p.q_min) / (p.q_max - p.q_min)
-        f = ca.Function("objective", [self._form.nlp["x"], self._form.nlp["p"]], [self._form.nlp["f"]])
-        return float(f(self._form.pack(v, levels, slacks), self._p))
-
     def predict(self, x0: float, inputs: np.ndarray, d: float) -> np.ndarray:
         levels = [x0]
         for u_k in inputs:

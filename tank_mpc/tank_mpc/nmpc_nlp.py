@@ -30,8 +30,8 @@ ACTIVE_TOLERANCE = 1e-12
 @dataclass(frozen=True)
 class Formulation:
     """An NLP in w with parameters p, its bounds as functions of p, and the layout of w
-    (``stage`` variables and ``rows`` constraints a stage; ``v``, ``x``, ``s``: offsets
-    of the scaled input v_k, the level x_{k+1} and its slack s_{k+1} in a stage).
+    (``stage`` variables and ``rows`` constraints a stage; ``v``, ``x``: offsets of the
+    scaled input v_k and the level x_{k+1} in a stage).
     ``guess(p) -> (w0, lam_x0, lam_g0, cost_lam_x0, cost_lam_g0)`` the cold starts (see
     :func:`adjoint_guess`)."""
 
@@ -44,20 +44,10 @@ class Formulation:
     rows: int
     v: int
     x: int
-    s: int
-    c: int | None = None  # offset of the copy c_{k+1} = v_k of the optimal-control form
 
     @property
     def N(self) -> int:
         return self.nlp["x"].shape[0] // self.stage
-
-    def pack(self, v: np.ndarray, levels: np.ndarray, slacks: np.ndarray) -> np.ndarray:
-        """w of the scaled inputs v_0..v_{N-1}, the levels x_1..x_N and the slacks s_1..s_N."""
-        w = np.zeros(self.nlp["x"].shape[0])
-        w[self.v::self.stage], w[self.x::self.stage], w[self.s::self.stage] = v, levels, slacks
-        if self.c is not None:
-            w[self.c::self.stage] = v
-        return w
 
 
 class NLPParameters:
@@ -153,7 +143,7 @@ def interleaved_form(N: int) -> Formulation:
     ubg = ca.repmat(ca.vertcat(0.0, lim.dq_max / q_span, inf, lim.h_max), N)
     bounds_g = ca.Function("bounds_g", [p.vector], [lbg, ubg])
     return Formulation(nlp, lbw=np.tile([0.0, -inf, 0.0], N), ubw=np.tile([1.0, inf, inf], N),
-                        bounds_g=bounds_g, guess=adjoint_guess(nlp, p, N), stage=3, rows=4, v=0, x=1, s=2)
+                        bounds_g=bounds_g, guess=adjoint_guess(nlp, p, N), stage=3, rows=4, v=0, x=1)
 
 
 def adjoint_guess(nlp: dict[str, Any], p: NLPParameters, N: int) -> ca.Function:
@@ -230,7 +220,7 @@ def optimal_control_form(N: int) -> Formulation:
                         ["p"], ["w0", "lam_x0", "lam_g0", "cost_lam_x0", "cost_lam_g0"])
     return Formulation(nlp, lbw=np.tile([0.0, 0.0, -inf, -inf], N), ubw=np.tile([1.0, inf, inf, inf], N),
                         bounds_g=ca.Function("bounds_g", [p.vector], [lbg, ubg]), guess=guess,
-                        stage=4, rows=5, v=0, x=2, s=1, c=3)
+                        stage=4, rows=5, v=0, x=2)
 
 
 def kkt_residuals(form: Formulation) -> ca.Function:
