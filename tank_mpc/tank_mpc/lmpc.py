@@ -36,7 +36,8 @@ import scipy.sparse as sp
 
 from tank_mpc.base import RecedingHorizonController
 from tank_mpc.cost import horizon_cost, weights
-from tank_mpc.settings import OSQP_RHO, MPCSettings, MPCSolution, osqp_options
+from tank_mpc.settings import MPCSettings, MPCSolution
+from tank_mpc.solver_options import osqp_options
 from tank_plant.model import LinearModel, TankParameters, linearise
 
 
@@ -72,10 +73,11 @@ class LMPC(RecedingHorizonController):
         self._rows_per_stage = 6
         self._P = sp.triu(P, format="csc")
         self._A = (A.tocsc() @ sp.diags(scale)).tocsc()
+        self._osqp_options = osqp_options(st)
         self._solver = osqp.OSQP()
         self._solver.setup(
             self._P, np.zeros(n), self._A, np.zeros(len(rows)), np.zeros(len(rows)),
-            **osqp_options(st),
+            **self._osqp_options,
         )
         self._templates(params)
 
@@ -107,18 +109,6 @@ class LMPC(RecedingHorizonController):
         self._u_template = np.tile([0.0, st.dq_max, inf, st.h_max - m.h_L, p.q_max, inf], N)
         self._dyn_rows = np.arange(0, self._rows_per_stage * N, self._rows_per_stage)
 
-    def qp_objective(self, x0: float, u_prev: float, d: float, reference: np.ndarray, inputs: np.ndarray,
-                     levels: np.ndarray, slacks: np.ndarray) -> float:
-        """1/2 v'Pv + q'v of the QP at the trajectory ``inputs`` u_0..u_{N-1} [m^3/s],
-        ``levels`` x_1..x_N [m], ``slacks`` s_1..s_N [m] (J(v) - J(0), module docstring)."""
-        v = np.zeros(3 * self.N)
-        v[self._iu] = np.asarray(inputs, dtype=float) / self._scale[self._iu]
-        v[self._ix] = np.asarray(levels, dtype=float) - self.model.h_L
-        v[self._isl] = slacks
-        q = self._vectors(x0, u_prev, d, np.broadcast_to(np.asarray(reference, dtype=float), (self.N,)))[0]
-        P = self._P + sp.triu(self._P, k=1).T
-        return float(0.5 * v @ (P @ v) + q @ v)
-
     def predict(self, x0: float, inputs: np.ndarray, d: float) -> np.ndarray:
         m = self.model
         dx = [x0 - m.h_L]
@@ -127,7 +117,7 @@ class LMPC(RecedingHorizonController):
         return np.array(dx) + m.h_L
 
     def _reset_solver(self) -> None:
-        self._solver.update_settings(rho=OSQP_RHO)  # forget the rho adapted to earlier problems
+        self._solver.update_settings(rho=self._osqp_options["rho"])  # forget the rho adapted to earlier problems
         self._solver.warm_start(x=np.zeros(3 * self.N), y=np.zeros(self._A.shape[0]))
 
     def _vectors(self, x0: float, u_prev: float, d: float, r: np.ndarray) -> tuple[np.ndarray, ...]:

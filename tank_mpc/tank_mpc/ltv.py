@@ -57,7 +57,8 @@ import scipy.sparse as sp
 
 from tank_mpc.base import RecedingHorizonController
 from tank_mpc.compiled import CompiledFunction, InProcessFunction, load_or_in_process
-from tank_mpc.settings import MPCSettings, MPCSolution, osqp_options
+from tank_mpc.settings import MPCSettings, MPCSolution
+from tank_mpc.solver_options import osqp_options
 from tank_plant.model import TankParameters, euler_step
 
 #: Rows of the QP per stage: dynamics, rate, level >=, level <=, input bound, slack >= 0.
@@ -97,12 +98,6 @@ class LTVMPC(RecedingHorizonController):
         n = VARIABLES_PER_STAGE * N
         self._iu, self._ix, self._isl = (np.arange(j, n, VARIABLES_PER_STAGE) for j in range(3))
         self.linearisation = euler_linearisation(params, N)
-        # The same function with one input vector (x_0, ubar, d) and one output vector
-        # (xbar, A, B), for :meth:`linearise`.
-        packed_in = ca.SX.sym("x0_ubar_d", N + 2)
-        packed_out = self.linearisation(packed_in[0], packed_in[1:N + 1].T, packed_in[N + 1])
-        self._packed_linearisation = ca.Function("euler_linearisation_packed", [packed_in],
-                                                 [ca.vertcat(*(v.T for v in packed_out))])
         self._q_span = params.q_max - params.q_min
         scale = np.ones(n)
         scale[self._iu] = self._q_span
@@ -115,12 +110,17 @@ class LTVMPC(RecedingHorizonController):
         self._r = slice(SAMPLE_DATA, SAMPLE_DATA + N)
         self._plan = self._data[SAMPLE_DATA + N:]  # a view: the plan is written in place
         self._Ax, self._qv, self._lv, self._uv, self._lin, self._scalars = self._fn.outputs
+        self._osqp_options = osqp_options(settings)
         self._setup_solver()
         self._planned = False  # the plan buffer holds the optimal inputs of the last successful solve
         self._linearised = False  # the linearisation buffer holds a sample's
         self._warm = False  # the warm-start buffers hold the last solution, shifted
         self._x_warm = np.zeros(n)
         self._y_warm = np.zeros(ROWS_PER_STAGE * N)
+
+    def wait_compiled(self, timeout: float | None = None) -> bool:
+        """The QP data function is compiled (or found in the cache) at construction."""
+        return isinstance(self._fn, CompiledFunction)
 
     # -- constant structure ----------------------------------------------------------------
     def _cost_matrix(self) -> sp.csc_matrix:
@@ -254,7 +254,7 @@ class LTVMPC(RecedingHorizonController):
         self._solver = osqp.OSQP()
         self._solver.setup(
             self._P, self._q_template.copy(), self._A, self._l_template.copy(), self._u_template.copy(),
-            **osqp_options(self.settings),
+            **self._osqp_options,
         )
 
     def _reset_solver(self) -> None:
@@ -263,18 +263,6 @@ class LTVMPC(RecedingHorizonController):
         self._planned = False
         self._warm = False
         self._setup_solver()
-
-    def nominal_inputs(self, u_prev: float) -> np.ndarray:
-        """ubar of this sample: the last optimal inputs shifted by one sample, or u_{-1} held."""
-        if not self._planned:
-            return np.full(self.N, u_prev)
-        return np.append(self._plan[1:], self._plan[-1])
-
-    def linearise(self, x0: float, ubar: np.ndarray, d: float) -> dict[str, np.ndarray]:
-        """xbar_0..xbar_N, A_0..A_{N-1}, B_0..B_{N-1} along ``ubar`` from ``x0`` with ``d``."""
-        out = self._packed_linearisation(np.concatenate(([x0], ubar, [d]))).full().ravel()
-        xbar, A, B = out[: self.N], out[self.N: 2 * self.N], out[2 * self.N:]
-        return {"xbar": np.concatenate(([x0], xbar)), "ubar": np.asarray(ubar, dtype=float), "A": A, "B": B}
 
     @property
     def last_linearisation(self) -> dict[str, np.ndarray]:
