@@ -24,8 +24,7 @@ from tank_bringup_scripts.campaign_spec import Run, perturbed, settings_with
 from tank_bringup_scripts.cli import Configuration, load_configuration
 from tank_bringup_scripts.closed_loop import ClosedLoopResult, run_closed_loop
 from tank_bringup_scripts.metrics import compute_metrics
-from tank_mpc.controllers import make_controllers
-from tank_mpc.nmpc import NMPC
+from tank_mpc.controllers import make_controllers, wait_compiled
 
 #: Per process: scenario -> its configuration; (scenario, grid point) -> controllers.
 _configurations: dict[str, Configuration] = {}
@@ -56,9 +55,7 @@ def closed_loop(run: Run, reuse_solvers: bool = True) -> tuple[ClosedLoopResult,
     if reuse_solvers:
         if key not in _controllers:
             _controllers[key] = make_controllers(config.params, settings)
-            nmpc = _controllers[key]["nmpc"]
-            if isinstance(nmpc, NMPC):  # every run of the worker with the compiled solver, from its first sample
-                nmpc.wait_compiled()
+            wait_compiled(_controllers[key])  # every run of the worker with the compiled solvers, from its first sample
         controllers = _controllers[key]
     scenario = config.scenario.with_overrides(noise_std=run.noise_std, seed=run.noise_seed,
                                               disturbance=config.scenario.disturbance + run.disturbance)
