@@ -147,21 +147,26 @@ def node_factories(tanks: Iterable[int], kinds: Sequence[str], mode: str, parame
     and no type description service (their log goes to the child's log file): 7 services and
     a publisher less per node, about half of its DDS endpoints. All nodes of a process share
     one DDS participant, where creating or deleting an endpoint costs more the more endpoints
-    it has: 50 tanks in one process were torn down in 1.2 s so, in 15 s with the services."""
+    it has: 50 tanks in one process were torn down in 1.2 s so, in 15 s with the services.
+
+    The plants integrate in closed form (:mod:`tank_plant.exact_level`: 6 us a step against
+    0.2 ms for CVODES, and within 1e-15 m of a DOP853 integration at rtol 1e-14)."""
     from rclpy.parameter import Parameter
 
     from tank_bringup_scripts.reference_publisher import ReferencePublisher
     from tank_estimator.estimator_node import EstimatorNode
     from tank_mpc.controller_node import ControllerNode
     from tank_plant.plant_node import PlantNode
+    from tank_plant.simulator import EXACT, IntegratorSettings
 
     classes = {"reference_publisher": ReferencePublisher, "estimator": EstimatorNode,
                "controller": ControllerNode, "plant": PlantNode}
     overrides = {"plant": [Parameter("clock_mode", value="realtime")], "controller": [Parameter("mode", value=mode)]}
     options = {} if parameter_services else {"start_parameter_services": False, "enable_rosout": False}
     lean = [] if parameter_services else [Parameter(START_TYPE_DESCRIPTION_SERVICE, value=False)]
+    own = {"plant": {"integrator": IntegratorSettings(method=EXACT)}}
     return [partial(classes[kind], namespace=namespace(tank), parameter_overrides=overrides.get(kind, []) + lean,
-                    **options)
+                    **options, **own.get(kind, {}))
             for kind in NODE_ORDER if kind in kinds for tank in tanks]
 
 

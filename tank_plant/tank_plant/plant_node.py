@@ -45,7 +45,7 @@ from tank_plant.ros.parameters import (
 )
 from tank_plant.table import Setting
 from tank_plant.ros.runner import run_node
-from tank_plant.simulator import DisturbanceProfile
+from tank_plant.simulator import DisturbanceProfile, IntegratorSettings
 
 CLOCK_MODES = ("realtime", "accelerated", "lockstep")
 #: While waiting for a command in lockstep, /clock is published again this often
@@ -87,7 +87,8 @@ PLANT_SPECS = [
 class PlantNode(Node):
     """The simulated tank (see the module docstring)."""
 
-    def __init__(self, **kwargs) -> None:
+    def __init__(self, integrator: IntegratorSettings = IntegratorSettings(), **kwargs) -> None:
+        """``integrator``: how the tank is integrated (the fleet takes the closed form, ``exact``)."""
         super().__init__("plant", namespace=kwargs.pop("namespace", DEFAULT_NAMESPACE), **kwargs)
         self.params = declare_tank_parameters(self)
         defaults = read_parameter_files([package_config("tank_plant", "plant.yaml")])
@@ -104,7 +105,7 @@ class PlantNode(Node):
             raise ValueError(f"parameters 'disturbance_profile.times' and 'disturbance_profile.values': {exc}") from None
         valve = ValveSettings.from_mapping(values, source="plant parameters")
         self.process = PlantProcess(self.params, values["initial_level"], valve, disturbance=self._total_disturbance(),
-                                    noise_std=values["noise_std"], seed=values["seed"])
+                                    noise_std=values["noise_std"], seed=values["seed"], integrator=integrator)
         self.stop_time = Time(seconds=values["stop_time"]) if values["stop_time"] > 0.0 else None
         self.step_timeout = values["lockstep.step_timeout"]
         self.add_on_set_parameters_callback(self._on_set_parameters)

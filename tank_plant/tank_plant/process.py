@@ -18,7 +18,7 @@ from typing import Any
 
 from tank_plant.model import TankParameters, steady_state_flow
 from tank_plant.params import load_config, require
-from tank_plant.simulator import Disturbance, TankSimulator
+from tank_plant.simulator import Disturbance, IntegratorSettings, TankSimulator
 
 
 def resting_flow(h: float, disturbance: float, params: TankParameters) -> float:
@@ -71,10 +71,12 @@ class PlantProcess:
     """Tank plus valve, advanced in time by :meth:`advance_to`."""
 
     def __init__(self, params: TankParameters, h0: float, valve: ValveSettings, disturbance: Disturbance = 0.0,
-                 noise_std: float = 0.0, seed: int | None = None, t0: float = 0.0) -> None:
+                 noise_std: float = 0.0, seed: int | None = None, t0: float = 0.0,
+                 integrator: IntegratorSettings = IntegratorSettings()) -> None:
         valve.check(params)
         self.params, self.valve = params, valve
-        self.tank = TankSimulator(params, h0, disturbance=disturbance, noise_std=noise_std, seed=seed, t0=t0)
+        self.tank = TankSimulator(params, h0, disturbance=disturbance, noise_std=noise_std, seed=seed, t0=t0,
+                                  integrator=integrator)
         self.flow = resting_flow(h0, self.tank.disturbance(t0), params) if valve.initial_flow is None \
             else valve.initial_flow
         self.last_command_time = t0

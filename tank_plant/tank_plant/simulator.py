@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from tank_plant.exact_level import level_after
 from tank_plant.model import TankParameters, level_rate
 
 Disturbance = float | Callable[[float], float]
@@ -78,8 +79,11 @@ class DisturbanceProfile:
         return self.times[i] if i < len(self.times) else math.inf
 
 
-#: Integration methods: CasADi's CVODES, or one of scipy's ``solve_ivp`` (for every stretch).
+#: Integration methods: CasADi's CVODES, the closed form of :mod:`tank_plant.exact_level`
+#: (a stretch that meets a limit goes to DOP853 with events, as with CVODES), or one of scipy's
+#: ``solve_ivp`` (for every stretch).
 CVODES = "cvodes"
+EXACT = "exact"
 SCIPY_METHODS = ("DOP853", "Radau", "RK45", "BDF", "LSODA")
 
 
@@ -96,8 +100,8 @@ class IntegratorSettings:
             raise ValueError(f"integrator rtol must lie in (0, 1e-8], got {self.rtol}")
         if not self.atol > 0.0:
             raise ValueError(f"integrator atol must be > 0, got {self.atol}")
-        if self.method not in (CVODES, *SCIPY_METHODS):
-            raise ValueError(f"integrator method must be one of {(CVODES, *SCIPY_METHODS)}, got {self.method!r}")
+        if self.method not in (CVODES, EXACT, *SCIPY_METHODS):
+            raise ValueError(f"integrator method must be one of {(CVODES, EXACT, *SCIPY_METHODS)}, got {self.method!r}")
 
 
 def cvodes_integrator(params: TankParameters, settings: IntegratorSettings) -> ca.Function:
@@ -191,12 +195,18 @@ class TankSimulator:
         """Integrate from ``t`` towards ``t_end``; return the time reached (a limit, a change of
         the disturbance, or ``t_end``)."""
         until = self._constant_until(t)
-        if self._cvodes is not None and until is not None and 0.0 < self.h < self.params.h_max:
+        closed_form = self.integrator.method == EXACT
+        if (self._cvodes is not None or closed_form) and until is not None and 0.0 < self.h < self.params.h_max:
             t_next = min(until, t_end)
-            try:
-                h = float(self._cvodes(x0=self.h, p=[q_in + self.disturbance(t), t_next - t])["xf"])
-            except RuntimeError:  # CVODES failed: the adaptive Runge-Kutta below decides
-                h = math.nan
+            q = q_in + self.disturbance(t)
+            if closed_form:
+                h = level_after(self.h, q, t_next - t, self.params)
+                h = math.nan if h is None else h
+            else:
+                try:
+                    h = float(self._cvodes(x0=self.h, p=[q, t_next - t])["xf"])
+                except RuntimeError:  # CVODES failed: the adaptive Runge-Kutta below decides
+                    h = math.nan
             if 0.0 < h < self.params.h_max:  # monotone, so no limit was met on the way
                 self.h = h
                 return t_next
@@ -207,7 +217,7 @@ class TankSimulator:
         from scipy.integrate import solve_ivp  # only here: scipy takes about 0.7 s to import
 
         p = self.params
-        method = "DOP853" if self.integrator.method == CVODES else self.integrator.method
+        method = "DOP853" if self.integrator.method in (CVODES, EXACT) else self.integrator.method
 
         def rhs(s: float, y: np.ndarray) -> list[float]:
             h = min(max(y[0], 0.0), p.h_max)
