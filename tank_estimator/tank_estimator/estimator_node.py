@@ -43,6 +43,7 @@ from tank_plant.ros.diagnostics import STARTUP_STATUS_PERIOD, STATUS_PERIOD, dia
 from tank_plant.ros.graph import publishers_matched, subscribed_by
 from tank_plant.ros.delivery import WithMessageInfo
 from tank_plant.ros.names import DATA_QOS, DEFAULT_NAMESPACE, LATCHED_QOS, Topics
+from tank_plant.ros.outputs import listened
 from tank_plant.ros.parameters import accepted, declare_parameters, declare_tank_parameters, rejected
 from tank_plant.table import Setting
 from tank_plant.ros.runner import run_node
@@ -97,6 +98,7 @@ class EstimatorNode(Node):
         self.wait_timer = self.create_timer(INPUT_WAIT_PERIOD, self._on_wait_timer, clock=steady, autostart=False)
         # Every STARTUP_STATUS_PERIOD s until the inputs are connected, then every STATUS_PERIOD s.
         self.status_timer = self.create_timer(STARTUP_STATUS_PERIOD, self._publish_diagnostics, clock=steady)
+        self.status_connected = False  # a status said inputs and outputs connected
         self.get_logger().info(f"estimator ready: {self.values['estimator.method'].upper()} (nonlinear) and KF (linear) "
                                "on (level, disturbance)")
 
@@ -171,8 +173,10 @@ class EstimatorNode(Node):
         # the sample ends (in lockstep the next /clock follows the flow it brings about).
         if self.wall_clock:
             self.pub_estimate.publish(msg)
-        self.pub_level.publish(Float64(data=estimate.level[self.active_model]))
-        self.pub_disturbance.publish(Float64(data=estimate.disturbance[self.active_model]))
+        if listened(self.pub_level):
+            self.pub_level.publish(Float64(data=estimate.level[self.active_model]))
+        if listened(self.pub_disturbance):
+            self.pub_disturbance.publish(Float64(data=estimate.disturbance[self.active_model]))
         if not self.wall_clock:
             self.pub_estimate.publish(msg)
 
@@ -182,6 +186,12 @@ class EstimatorNode(Node):
         return (self.get_clock().now() - self.last_good).nanoseconds / 1e9
 
     def _publish_diagnostics(self) -> None:
+        if not listened(self.pub_diagnostics):
+            # No one to tell and no one waiting for the connected status: the regular period
+            # (a status that someone gets goes back to the start-up period until connected).
+            self.status_timer.timer_period_ns = int(STATUS_PERIOD * 1e9)
+            self._last_problem = ""
+            return
         age = self.estimate_age()
         stale = age > self.values["stale_after"]
         if self.last_good is None:
@@ -207,8 +217,8 @@ class EstimatorNode(Node):
              "inputs_connected": inputs, "outputs_connected": outputs},
         )
         self.pub_diagnostics.publish(diagnostic_array(self, status))
-        if inputs and outputs:
-            self.status_timer.timer_period_ns = int(STATUS_PERIOD * 1e9)
+        self.status_connected = self.status_connected or (inputs and outputs)
+        self.status_timer.timer_period_ns = int((STATUS_PERIOD if self.status_connected else STARTUP_STATUS_PERIOD) * 1e9)
         self._last_problem = ""
 
 

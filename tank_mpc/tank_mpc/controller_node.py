@@ -53,6 +53,7 @@ from tank_plant.params import package_config, read_parameter_files
 from tank_plant.ros.diagnostics import STARTUP_STATUS_PERIOD, diagnostic_array, diagnostic_status
 from tank_plant.ros.delivery import WithMessageInfo
 from tank_plant.ros.graph import FirstDelivery, publishers_matched, subscribed_by
+from tank_plant.ros.outputs import listened
 from tank_plant.ros.names import (
     CLOCK_SUBSCRIPTION_QOS, COMMAND_QOS, DATA_QOS, DEFAULT_NAMESPACE, LATCHED_QOS, Topics,
 )
@@ -343,6 +344,9 @@ class ControllerNode(Node):
             self.pub_flow.publish(Float64(data=decision.u))
 
     def _publish_decision(self, now: Time, age: float, decision: Decision) -> None:
+        if not listened(self.pub_diagnostics):
+            self._mode_event = ""  # gone with the status, as if published to no one
+            return
         solution, sup = decision.solution, self.supervisor
         values = {"t_s": now.nanoseconds / 1e9, "mode": sup.mode, "status": solution.status,
                   "solver_status": solution.solver_status, "solve_time_s": solution.solve_time,
@@ -372,6 +376,8 @@ class ControllerNode(Node):
 
     def _publish_prediction(self, decision: Decision) -> None:
         """The predicted levels h_k, k = 0..N, as points at time_from_start = k*T_s."""
+        if not listened(self.pub_prediction):
+            return
         msg, levels = self.prediction, decision.solution.levels
         if len(msg.points) != len(levels):
             T_s_ns = RclpyDuration(seconds=self.tank.T_s).nanoseconds
@@ -383,6 +389,8 @@ class ControllerNode(Node):
         self.pub_prediction.publish(msg)
 
     def _publish_status(self, level: bytes, message: str, values: dict) -> None:
+        if not listened(self.pub_diagnostics):
+            return
         status = diagnostic_status(self.get_fully_qualified_name(), "MPC", level, message, values)
         self.pub_diagnostics.publish(diagnostic_array(self, status))
 

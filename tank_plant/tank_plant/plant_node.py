@@ -40,6 +40,7 @@ from tank_plant.estimate import finite_float
 from tank_plant.ros.diagnostics import diagnostic_array, diagnostic_status
 from tank_plant.ros.graph import publishers_matched, subscribed_by
 from tank_plant.ros.names import DATA_QOS, DEFAULT_NAMESPACE, Topics
+from tank_plant.ros.outputs import listened
 from tank_plant.ros.parameters import (
     accepted, check_choices, declare_parameters, declare_tank_parameters, rejected,
 )
@@ -194,10 +195,14 @@ class PlantNode(Node):
         self._log_valve_state()
         self.pub_applied.publish(Float64(data=sample.applied_flow))
         self.pub_level.publish(Float64(data=sample.measured_level))
-        self.pub_true_level.publish(Float64(data=sample.true_level))
+        if listened(self.pub_true_level):
+            self.pub_true_level.publish(Float64(data=sample.true_level))
         self._publish_diagnostics()
 
     def _publish_diagnostics(self) -> None:
+        if not listened(self.pub_diagnostics):
+            self._last_warning = ""
+            return
         p = self.process
         level = DiagnosticStatus.WARN if (p.failsafe_active or self._last_warning) else DiagnosticStatus.OK
         message = "fail-safe flow: no command" if p.failsafe_active else (self._last_warning or "ok")
