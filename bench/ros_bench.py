@@ -48,6 +48,11 @@ LOCKSTEP_WALL_TARGET = 4.0
 LOCKSTEP_SAMPLE_TARGET = 5e-3
 REALTIME_P99_TARGET = 5e-3
 FLEET_RSS_TARGET_MB, FLEET_RSS_TANKS = 3000.0, 100
+#: Issue 22: 1 000 tanks in real time on 2 cores (T_s = 2 s) leave at most about this much CPU
+#: per tank-sample [ms] (2 cores * 2 s / 1000 = 4 ms, less the watcher and some headroom).
+FLEET_CPU_TARGET_MS = 3.5
+#: Tanks and wall seconds of the hop-by-hop cost model (bench.fleet_cost, one process, profiled).
+FLEET_COST_TANKS, FLEET_COST_DURATION = 100, 30.0
 #: The earlier benchmark's bound of each node's RSS [MB].
 NODE_RSS_TARGET_MB = 150.0
 
@@ -235,6 +240,17 @@ def fleet(domain: int, work: Path) -> dict:
     return json.loads(report.read_text())["runs"][0]
 
 
+def fleet_cost(domain: int, work: Path) -> dict:
+    """Where a tank-sample's CPU goes, hop by hop (:mod:`bench.fleet_cost`: FLEET_COST_TANKS
+    tanks' nodes in one process, profiled over FLEET_COST_DURATION s)."""
+    report = work / "fleet_cost.json"
+    with open(work / "fleet_cost.log", "w") as log:
+        subprocess.run([sys.executable, "-m", "bench.fleet_cost", "--tanks", str(FLEET_COST_TANKS),
+                        "--duration", f"{FLEET_COST_DURATION:g}", "--json", str(report)],
+                       env=_env(domain), check=True, stdout=log, stderr=log)
+    return json.loads(report.read_text())
+
+
 def run(results: dict) -> None:
     """Measure and store everything under ``results['ros']``: lockstep for each mode of
     ``results['config']['modes']`` (default all of :data:`tank_plant.modes.MODES`)."""
@@ -246,6 +262,7 @@ def run(results: dict) -> None:
         domain = DOMAIN_BASE + len(modes)
         ros["realtime"] = realtime_loop(domain, work)
         ros["fleet"] = fleet(domain + 1, work)
+        ros["fleet_cost"] = fleet_cost(domain + 2, work)
     results["ros"] = ros
 
 
@@ -289,6 +306,9 @@ def targets(ros: dict) -> list[dict]:
                         f"(issue 11: {FLEET_RSS_TANKS} tanks in {FLEET_RSS_TARGET_MB / 1e3:g} GB)",
                         fl["rss_per_tank_mb"], "<=", FLEET_RSS_TARGET_MB / FLEET_RSS_TANKS, "MB",
                         "fleet.rss_per_tank_mb"))
+    out.append(_outcome(f"fleet_cpu_per_tank_sample[{fl['tanks']}]", f"CPU per tank-sample, {fl['tanks']} tanks "
+                        "(issue 22: 1 000 tanks on 2 cores)", fl["cpu_per_tank_sample_ms"], "<=", FLEET_CPU_TARGET_MS,
+                        "ms", "fleet.cpu_per_tank_sample_ms", primary=False))
     return out
 
 
@@ -328,6 +348,16 @@ def markdown_lines(ros: dict) -> list[str]:
               f"| {fl['tanks']} | {fl['processes']} | {fl['startup_s']:.1f} | {fl['duration_s']:.0f} | {fl['samples']} | "
               f"{fl['missed_samples']} | {latency} | {fl['cpu_per_tank_sample_ms']:.2f} | {fl['rss_total_mb']:.0f} | "
               f"{fl['rss_per_tank_mb']:.1f} |"]
+    cost = ros.get("fleet_cost")
+    if cost:
+        lines += ["", f"Cost per tank-sample, hop by hop ({cost['tanks']} tanks' nodes in one process, "
+                  f"{cost['duration_s']:.0f} s, cProfile on the thread's CPU clock; bench/fleet_cost.py):", "",
+                  "| hop | CPU per tank-sample [ms] |", "|---|---|"]
+        lines += [f"| {hop} | {ms:.3f} |" for hop, ms in cost["hops_ms"].items()]
+        lines += [f"| executor + rclpy outside the callbacks | {cost['executor_and_rclpy_ms']:.3f} |",
+                  f"| middleware threads | {cost['middleware_threads_ms']:.3f} |",
+                  f"| watcher (in the fleet a process of its own) | {cost['watcher_ms']:.3f} |",
+                  f"| **process total (profiled)** | **{cost['cpu_per_tank_sample_ms']:.3f}** |"]
     return lines + [""]
 
 
