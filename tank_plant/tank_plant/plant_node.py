@@ -40,12 +40,13 @@ from tank_plant.estimate import finite_float
 from tank_plant.ros.diagnostics import diagnostic_array, diagnostic_status
 from tank_plant.ros.graph import publishers_matched, subscribed_by
 from tank_plant.ros.names import DATA_QOS, DEFAULT_NAMESPACE, Topics
+from tank_plant.ros.outputs import listened
 from tank_plant.ros.parameters import (
     accepted, check_choices, declare_parameters, declare_tank_parameters, rejected,
 )
 from tank_plant.table import Setting
 from tank_plant.ros.runner import run_node
-from tank_plant.simulator import DisturbanceProfile
+from tank_plant.simulator import DisturbanceProfile, IntegratorSettings
 
 CLOCK_MODES = ("realtime", "accelerated", "lockstep")
 #: While waiting for a command in lockstep, /clock is published again this often
@@ -87,7 +88,8 @@ PLANT_SPECS = [
 class PlantNode(Node):
     """The simulated tank (see the module docstring)."""
 
-    def __init__(self, **kwargs) -> None:
+    def __init__(self, integrator: IntegratorSettings = IntegratorSettings(), **kwargs) -> None:
+        """``integrator``: how the tank is integrated (the fleet takes the closed form, ``exact``)."""
         super().__init__("plant", namespace=kwargs.pop("namespace", DEFAULT_NAMESPACE), **kwargs)
         self.params = declare_tank_parameters(self)
         defaults = read_parameter_files([package_config("tank_plant", "plant.yaml")])
@@ -104,7 +106,7 @@ class PlantNode(Node):
             raise ValueError(f"parameters 'disturbance_profile.times' and 'disturbance_profile.values': {exc}") from None
         valve = ValveSettings.from_mapping(values, source="plant parameters")
         self.process = PlantProcess(self.params, values["initial_level"], valve, disturbance=self._total_disturbance(),
-                                    noise_std=values["noise_std"], seed=values["seed"])
+                                    noise_std=values["noise_std"], seed=values["seed"], integrator=integrator)
         self.stop_time = Time(seconds=values["stop_time"]) if values["stop_time"] > 0.0 else None
         self.step_timeout = values["lockstep.step_timeout"]
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -193,10 +195,14 @@ class PlantNode(Node):
         self._log_valve_state()
         self.pub_applied.publish(Float64(data=sample.applied_flow))
         self.pub_level.publish(Float64(data=sample.measured_level))
-        self.pub_true_level.publish(Float64(data=sample.true_level))
+        if listened(self.pub_true_level):
+            self.pub_true_level.publish(Float64(data=sample.true_level))
         self._publish_diagnostics()
 
     def _publish_diagnostics(self) -> None:
+        if not listened(self.pub_diagnostics):
+            self._last_warning = ""
+            return
         p = self.process
         level = DiagnosticStatus.WARN if (p.failsafe_active or self._last_warning) else DiagnosticStatus.OK
         message = "fail-safe flow: no command" if p.failsafe_active else (self._last_warning or "ok")
