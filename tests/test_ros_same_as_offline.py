@@ -1,7 +1,8 @@
 """The ROS graph computes what the offline loop computes, also when the solver fails:
 with ``nmpc.max_iterations: 1`` in a parameter file given to both ``simulate`` and
 ``run --clock lockstep``, every sample's flow agrees (the fallback chain and the safe
-input are the same ControllerSupervisor in both)."""
+input are the same ControllerSupervisor in both), and with a scenario's scheduled operator
+actions (manual mode, two manual flows, back to automatic)."""
 from __future__ import annotations
 
 import sys
@@ -69,4 +70,21 @@ def test_ltv_and_mhe_same_flows_offline_and_through_the_graph(tmp_path, mode, es
     assert len(ros.t) == len(offline.t) == int(DURATION / T_S)
     difference = np.max(np.abs(ros.inlet_flow - offline.inlet_flow))
     print(f"{mode} with {estimator}: largest flow difference {difference:.3e} m^3/s")
+    assert difference <= 1e-9
+
+
+def test_operator_schedule_same_flows_offline_and_through_the_graph(tmp_path):
+    """AUTO -> MAN at 60 s (0.03 m^3/s), another manual flow at 80 s, MAN -> AUTO at 100 s: the
+    controller node applies the scheduled actions at the samples the offline loop does."""
+    params_file = tmp_path / "operator.yaml"
+    params_file.write_text(yaml.safe_dump({"/**": {"ros__parameters": {"scenario": {"operator": {
+        "times": [60.0, 80.0, 100.0], "modes": ["manual", "manual", "nmpc"], "manual_flows": [0.03, 0.08, 0.0]}}}}}))
+    common = ["--mode", "nmpc", "--params-file", str(params_file), "--duration", str(DURATION)]
+    offline, ros = _offline_and_ros(tmp_path, common, simulate_timeout=120, run_timeout=180)
+    assert len(ros.t) == len(offline.t) == round(DURATION / T_S)
+    statuses = [s["status"] for s in _statuses(tmp_path / "bag")]
+    assert statuses.count("manual") == round(40.0 / T_S), statuses
+    assert ros.inlet_flow[round(80.0 / T_S) - 1] == pytest.approx(0.03, abs=1e-12)
+    difference = np.max(np.abs(ros.inlet_flow - offline.inlet_flow))
+    print(f"operator schedule: largest flow difference {difference:.3e} m^3/s")
     assert difference <= 1e-9

@@ -8,7 +8,8 @@ sample k (t_k = k*T_s):
 2. the estimator's :class:`SamplePairing` propagates both filters with that flow and
    corrects them with y_k (the first measurement starts them);
 3. the :class:`ControllerSupervisor` solves the active mode's controller with its design
-   model's estimate (fallbacks and safe input included) and the reference preview;
+   model's estimate (fallbacks and safe input included) and the reference preview, or
+   applies the operator's flow in manual (the scenario's operator actions at their samples);
 4. the valve applies the input from t_k.
 """
 from __future__ import annotations
@@ -99,7 +100,7 @@ def run_closed_loop(
     plant = PlantProcess(plant_params, scenario.initial_level, valve, disturbance=scenario.total_disturbance,
                          noise_std=scenario.noise_std, seed=scenario.seed)
     pairing = SamplePairing(params, make_estimators(params, tuning, estimator, mhe))
-    supervisor = ControllerSupervisor(params, settings, mode, nmpc_solver)
+    supervisor = ControllerSupervisor(params, settings, mode, nmpc_solver, schedule=scenario.operator)
     supervisor.set_reference(scenario.reference)
     n = scenario.samples(params)
     rows = {name: np.empty(n) for name in ("t", "r", "h", "h_hat", "d_hat", "u", "solve")}

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import math
 import gc
 import os
 import signal
@@ -189,7 +190,7 @@ def run_parameters(args: argparse.Namespace, config, bag: Path | None) -> dict:
         },
         "/**/estimator": {"estimator.method": config.estimator},
         "/**/controller": {"mode": args.mode, "mpc.horizon": s.N, "mpc.weight_tracking": s.Q_x,
-                           "mpc.weight_input_rate": s.Q_u},
+                           "mpc.weight_input_rate": s.Q_u, **operator_parameters(sc.operator)},
         "/**/reference_publisher": {"scenario.reference_times": [float(t) for t in sc.reference.times],
                                     "scenario.reference_levels": [float(v) for v in sc.reference.levels]},
     }
@@ -226,6 +227,15 @@ def disturbance_profile_parameters(profile: DisturbanceProfile) -> dict[str, lis
     empty profile is the zero one at t = 0)."""
     times, values = (list(profile.times), list(profile.values)) if profile.times else ([0.0], [0.0])
     return {"disturbance_profile.times": times, "disturbance_profile.values": values}
+
+
+def operator_parameters(actions) -> dict[str, list]:
+    """The controller's ``operator.*`` parameters of the scenario's operator actions (none: an
+    empty mode, ROS has no empty arrays)."""
+    if not actions:
+        return {"operator.times": [0.0], "operator.modes": [""], "operator.manual_flows": [0.0]}
+    return {"operator.times": [a.t for a in actions], "operator.modes": [a.mode for a in actions],
+            "operator.manual_flows": [0.0 if math.isnan(a.manual_flow) else a.manual_flow for a in actions]}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -2,7 +2,9 @@
 
 The scenario library: ``config/scenarios/<name>.yaml`` of tank_bringup_scripts, each a ROS
 parameter file with the ``scenario.*`` parameters it changes from ``config/scenario.yaml``
-(the paper's), loaded after it (``--scenario NAME``).
+(the paper's), loaded after it (``--scenario NAME``). A scenario may schedule the operator's
+actions (``scenario.operator.times``, ``.modes``, ``.manual_flows``: mode changes, manual and its
+flow; :mod:`tank_mpc.operator`).
 """
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from tank_mpc.operator import OperatorAction, operator_schedule
 from tank_mpc.reference import ReferenceProfile
 from tank_plant.model import TankParameters
 from tank_plant.params import ParameterFileError, load_config, package_config, require
@@ -30,7 +33,7 @@ class Scenario:
     ``seed``; ``initial_flow`` [m^3/s] (default: the valve's resting flow,
     :func:`tank_plant.process.resting_flow`); ``plant_parameters``: a ROS parameter file of
     the plant's own tank.* parameters ("": the design model's; a relative name is a file in
-    tank_bringup_scripts' config/); ``description``."""
+    tank_bringup_scripts' config/); ``operator``: scheduled operator actions; ``description``."""
 
     initial_level: float
     reference: ReferenceProfile
@@ -42,6 +45,7 @@ class Scenario:
     initial_flow: float | None = None
     disturbance_profile: DisturbanceProfile = field(default_factory=DisturbanceProfile)
     plant_parameters: str = ""
+    operator: tuple[OperatorAction, ...] = ()
     description: str = ""
 
     def __post_init__(self) -> None:
@@ -94,6 +98,8 @@ def scenario_from_mapping(values: Mapping[str, Any], source: str = "parameters")
         seed=require(values, "scenario.seed", int, source),
         disturbance_profile=profile,
         plant_parameters=_optional(values, "scenario.plant_parameters", str, "", source),
+        operator=operator_schedule(*(_optional(values, f"scenario.operator.{name}", list, [], source)
+                                     for name in ("times", "modes", "manual_flows"))),
         description=_optional(values, "scenario.description", str, "", source),
     )
 

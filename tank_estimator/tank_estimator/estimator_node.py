@@ -37,7 +37,7 @@ from tank_estimator.filters import EstimatorTuning
 from tank_estimator.mhe import MHESettings
 from tank_estimator.pairing import PairingResult, SamplePairing
 from tank_plant.estimate import StateEstimate
-from tank_plant.modes import design_model
+from tank_plant.modes import MANUAL, design_model
 from tank_plant.params import package_config, read_parameter_files
 from tank_plant.ros.diagnostics import STARTUP_STATUS_PERIOD, STATUS_PERIOD, diagnostic_array, diagnostic_status
 from tank_plant.ros.graph import publishers_matched, subscribed_by
@@ -116,6 +116,8 @@ class EstimatorNode(Node):
 
     # -- inputs: messages in, one call, messages out ------------------------------------
     def _on_mode(self, msg: String) -> None:
+        if msg.data == MANUAL:  # the operator's flow: the filter of the mode before it stays
+            return
         try:
             self.active_model = design_model(msg.data)
         except ValueError as exc:

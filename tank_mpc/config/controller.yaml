@@ -23,7 +23,13 @@
     lmpc:
       max_iterations: 20000
       tolerance: 1.0e-6               # ADMM tolerance; the solution is then polished (exact active set)
-    mode: nmpc                        # nmpc | lmpc, switch at run time: ros2 param set /tank/controller mode lmpc
+    mode: nmpc                        # nmpc | lmpc | ltv | manual, switch at run time: ros2 param set /tank/controller mode lmpc
+    manual_flow: 0.0                  # the operator's flow in manual [m^3/s], within the valve's bounds; entering
+                                      # manual without it sets it to the applied flow (the input holds)
+    operator:                         # scheduled operator actions (a scenario's), applied at their samples;
+      times: [0.0]                    # read-only. An empty mode is no action (ROS has no empty arrays).
+      modes: [""]
+      manual_flows: [0.0]
     estimate_timeout: 5.0             # an estimate older than this [s] is stale: safe input, ERROR
     estimate_wait: 0.5                # wall seconds a sample waits for its estimate
     wait_for_subscribers: [""]        # node names that must subscribe to every controller topic (e.g. ["recorder"])

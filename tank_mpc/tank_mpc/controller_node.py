@@ -17,9 +17,13 @@ late timer shifts the later samples; a sample whose estimate has not come within
 timer starts with the first estimate, a quarter of a sample ahead of the measurements:
 each sample falls due just before its estimate and is solved as soon as the estimate
 arrives (at most ``estimate_wait`` wall seconds later, else with the last one).
-``mode`` (nmpc | lmpc) switches at run time,
+``mode`` (nmpc | lmpc | ltv | manual) switches at run time,
 bumplessly: the new controller starts from the applied input under the same rate
-limit. Fallbacks, reported on /diagnostics: a failed solve applies the shifted
+limit. In ``manual`` the input moves, rate-limited, to the parameter ``manual_flow`` [m^3/s]
+(the operator's valve; a value outside the valve's bounds is rejected); entering manual
+without setting ``manual_flow`` in the same request sets it to the applied flow (the input
+holds). ``operator.*``: scheduled mode changes and manual flows (a scenario's), applied at
+their samples (the parameters ``mode`` and ``manual_flow`` follow them). Fallbacks, reported on /diagnostics: a failed solve applies the shifted
 previous plan (its remaining N - 1 moves), then the other controller, then holds the
 input. A stale estimate (older than ``estimate_timeout``) or none moves the
 input, rate-limited, to the open-loop flow that holds the reference
@@ -48,7 +52,8 @@ from tank_mpc.schedule import WallSampleSchedule
 from tank_mpc.settings import MPCSettings
 from tank_mpc.supervisor import ERROR, OK, WARN, ControllerSupervisor, Decision
 from tank_plant.estimate import StateEstimate, finite_float
-from tank_plant.modes import MODES
+from tank_plant.modes import CONTROLLER_MODES, MANUAL
+from tank_mpc.operator import operator_schedule
 from tank_plant.params import package_config, read_parameter_files
 from tank_plant.ros.diagnostics import STARTUP_STATUS_PERIOD, diagnostic_array, diagnostic_status
 from tank_plant.ros.delivery import WithMessageInfo
@@ -73,7 +78,14 @@ REFERENCE_STATUS_PERIOD = 0.05
 LEVELS = {OK: DiagnosticStatus.OK, WARN: DiagnosticStatus.WARN, ERROR: DiagnosticStatus.ERROR}
 
 CONTROLLER_SPECS = [
-    Setting("mode", "controller: " + " | ".join(MODES) + " (switchable at run time)", choices=MODES, kind=str),
+    Setting("mode", "controller: " + " | ".join(CONTROLLER_MODES) + " (switchable at run time)",
+            choices=CONTROLLER_MODES, kind=str),
+    Setting("manual_flow", "the operator's flow in manual, within the valve's bounds", "m^3/s"),
+    Setting("operator.times", "scheduled operator actions: their times", "s", read_only=True, kind=list),
+    Setting("operator.modes", "scheduled operator actions: the mode of each ('' no action)", read_only=True,
+            kind=list),
+    Setting("operator.manual_flows", "scheduled operator actions: the manual flow of each", "m^3/s",
+            read_only=True, kind=list),
     Setting("nmpc.solver", f"NMPC solver: sqp (compiled SQP, mpc.horizon <= {SQP_MAX_HORIZON}; longer horizons "
             "are served by fatrop) | fatrop (structure-exploiting interior point, long horizons) | ipopt",
             read_only=True, choices=SOLVERS, kind=str),
@@ -94,9 +106,14 @@ class ControllerNode(Node):
         defaults = read_parameter_files([package_config("tank_mpc", "controller.yaml")])
         self.parameter_values = declare_parameters(self, CONTROLLER_SPECS, defaults)
         values = self.parameter_values
+        actions = [a for a in zip(values["operator.times"], values["operator.modes"], values["operator.manual_flows"])
+                   if a[1] != ""]
         self.supervisor = ControllerSupervisor(
             self.tank, MPCSettings.from_mapping(values, source="controller parameters"), values["mode"],
-            values["nmpc.solver"], values["estimate_timeout"])
+            values["nmpc.solver"], values["estimate_timeout"], operator_schedule(*map(list, zip(*actions)))
+            if actions else ())
+        if values["mode"] == MANUAL:
+            self.supervisor.set_manual_flow(values["manual_flow"])
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self.pub_flow = self.create_publisher(Float64, Topics.INLET_FLOW, DATA_QOS)
@@ -159,6 +176,12 @@ class ControllerNode(Node):
             if reason:
                 return rejected(reason)
             values[p.name] = p.value
+        names = {p.name for p in parameters}
+        q_min, q_max = self.tank.q_min, self.tank.q_max
+        manual_flow = finite_float(values["manual_flow"])
+        if "manual_flow" in names and (manual_flow is None or not q_min <= manual_flow <= q_max):
+            return rejected(f"manual_flow must be a finite number in [{q_min}, {q_max}] m^3/s, "
+                            f"got {values['manual_flow']!r}")
         try:
             self.supervisor.configure(MPCSettings.from_mapping(values, source="controller parameters"))
         except (ValueError, RuntimeError) as exc:
@@ -166,12 +189,29 @@ class ControllerNode(Node):
         self.parameter_values = values
         self.supervisor.estimate_timeout = values["estimate_timeout"]
         self.schedule.estimate_wait = values["estimate_wait"]
-        event = self.supervisor.switch(values["mode"])
+        self._mode_changed(self.supervisor.switch(values["mode"]))
+        if "manual_flow" in names:
+            self.supervisor.set_manual_flow(manual_flow)
+        return accepted()
+
+    def _mode_changed(self, event: str) -> None:
+        """After a switch (``event`` its text, '' none): on /diagnostics at the next sample and on controller_mode."""
         if event:
             self._mode_event = event
             self.pub_mode.publish(String(data=self.supervisor.mode))
             self.get_logger().info(event)
-        return accepted()
+
+    def _follow_operator(self) -> None:
+        """The parameters ``mode`` and ``manual_flow`` as the supervisor has them after a sample
+        (a scheduled action, or the applied flow taken on entering manual)."""
+        sup, values = self.supervisor, self.parameter_values
+        changes = []
+        if sup.mode != values["mode"]:
+            changes.append(Parameter("mode", value=sup.mode))
+        if sup.manual_flow is not None and sup.manual_flow != values["manual_flow"]:
+            changes.append(Parameter("manual_flow", value=sup.manual_flow))
+        if changes:
+            self.set_parameters_atomically(changes)
 
     # -- inputs ------------------------------------------------------------------------
     def _on_estimate(self, msg: JointState) -> None:
@@ -332,6 +372,8 @@ class ControllerNode(Node):
         now = self.get_clock().now()
         age = math.inf if self.estimate_time is None else (now - self.estimate_time).nanoseconds / 1e9
         decision = self.supervisor.step(now.nanoseconds / 1e9, self.estimate, age, self.estimate_measured)
+        if decision.mode_event:
+            self._mode_changed(decision.mode_event)
         # On wall time the flow goes out first (the loop's latency). On sim time the plant
         # advances on inlet_flow: everything else of this sample goes out first, so that each
         # message of sample k is published before /clock = t_{k+1}.
@@ -341,6 +383,7 @@ class ControllerNode(Node):
         self._publish_decision(now, age, decision)
         if not self.wall_clock:
             self.pub_flow.publish(Float64(data=decision.u))
+        self._follow_operator()
 
     def _publish_decision(self, now: Time, age: float, decision: Decision) -> None:
         solution, sup = decision.solution, self.supervisor
@@ -351,6 +394,8 @@ class ControllerNode(Node):
                   "reference_m": decision.reference, "level_estimate_m": decision.level_estimate,
                   "disturbance_estimate_m3s": decision.disturbance_estimate,
                   "reference_source": self.reference_source, "fallbacks": sup.fallbacks}
+        if sup.mode == MANUAL:
+            values["manual_flow_m3s"] = sup.manual_flow
         if self._mode_event:
             values["mode_event"], self._mode_event = self._mode_event, ""
         self._publish_status(LEVELS[decision.severity], solution.status, values)

@@ -18,7 +18,12 @@ Per sample t, with the latest state estimate (its age [s]) and the reference pro
    (each with its own design model's estimate); then hold u_{-1}. Severity OK when the first solve succeeded, else WARN.
 
 A mode switch is bumpless: the new controller starts cold from the applied input under
-the same rate limit. References outside the level bounds are clipped into them (WARN).
+the same rate limit. In ``manual`` (the operator's AUTO/MAN) nothing is solved: the input moves,
+rate-limited and bounded, from u_{-1} towards ``manual_flow``; on entering manual without a
+flow of its own the operator's flow is u_{-1} (the input holds: AUTO -> MAN starts from the
+applied flow), and MAN -> AUTO is the bumpless switch above. Scheduled operator actions
+(:mod:`tank_mpc.operator`) apply at the first sample at or after their time.
+References outside the level bounds are clipped into them (WARN).
 Every returned input is finite and within the input and rate bounds.
 """
 from __future__ import annotations
@@ -30,11 +35,12 @@ import numpy as np
 
 from tank_mpc.base import RecedingHorizonController
 from tank_mpc.controllers import make_controllers
+from tank_mpc.operator import TIME_TOLERANCE, OperatorAction
 from tank_mpc.reference import ReferenceProfile
 from tank_mpc.settings import MPCSettings, MPCSolution, safe_input
 from tank_plant.estimate import StateEstimate
 from tank_plant.model import TankParameters, steady_state_flow
-from tank_plant.modes import MODES, design_model
+from tank_plant.modes import CONTROLLER_MODES, MANUAL, MODES, design_model
 
 OK, WARN, ERROR = "ok", "warn", "error"
 
@@ -44,7 +50,8 @@ class Decision:
     """The outcome of one sample: ``u`` [m^3/s] to apply, the ``u_prev`` it was bounded
     against, the controller's ``solution`` (``status`` says which path), a ``severity``
     (ok | warn | error), and what it was computed from: the design model's estimate
-    (NaN without one) and the reference r_0 (NaN without one)."""
+    (NaN without one) and the reference r_0 (NaN without one); ``mode_event``: the switch a
+    scheduled operator action made at this sample ('' if none)."""
 
     u: float
     u_prev: float
@@ -53,17 +60,25 @@ class Decision:
     level_estimate: float
     disturbance_estimate: float
     reference: float
+    mode_event: str = ""
 
 
 class ControllerSupervisor:
-    """See the module docstring. ``mode`` one of :data:`tank_plant.modes.MODES`."""
+    """See the module docstring. ``mode`` one of :data:`tank_plant.modes.CONTROLLER_MODES`;
+    ``schedule``: operator actions in time order."""
 
     def __init__(self, params: TankParameters, settings: MPCSettings, mode: str = "nmpc",
-                 nmpc_solver: str = "sqp", estimate_timeout: float = math.inf) -> None:
-        design_model(mode)
+                 nmpc_solver: str = "sqp", estimate_timeout: float = math.inf,
+                 schedule: tuple[OperatorAction, ...] = ()) -> None:
+        _check_mode(mode)
         self.params, self.settings, self.nmpc_solver = params, settings, nmpc_solver
         self.controllers: dict[str, RecedingHorizonController] = make_controllers(params, settings, nmpc_solver)
         self.mode = mode
+        #: The automatic mode in force or, in manual, the one before it (its design model's estimate is reported).
+        self.auto_mode = mode if mode != MANUAL else MODES[0]
+        #: The operator's flow in manual [m^3/s]; None: u_{-1} at the next sample (the input holds).
+        self.manual_flow: float | None = None
+        self.schedule = list(schedule)
         self.estimate_timeout = estimate_timeout
         self.reference: ReferenceProfile | None = None
         self.last_flow: float | None = None  # the last input returned [m^3/s] ...
@@ -84,14 +99,36 @@ class ControllerSupervisor:
             self.settings, self.controllers = settings, controllers
 
     def switch(self, mode: str) -> str:
-        """Switch to ``mode`` at the next sample; returns the event text ('' if no change)."""
-        design_model(mode)
+        """Switch to ``mode`` at the next sample; returns the event text ('' if no change).
+        Into manual the operator's flow is reset to u_{-1} (see :meth:`set_manual_flow`)."""
+        _check_mode(mode)
         if mode == self.mode:
             return ""
         old, self.mode = self.mode, mode
-        self.controllers[mode].reset()
+        if mode == MANUAL:
+            self.manual_flow = None
+        else:
+            self.auto_mode = mode
+            self.controllers[mode].reset()
         self.consecutive_failures = 0
         return f"switched {old} -> {mode}"
+
+    def set_manual_flow(self, flow: float) -> None:
+        """The operator's flow [m^3/s] for manual: finite and within [q_min, q_max], else ValueError."""
+        p = self.params
+        if not (isinstance(flow, (int, float)) and math.isfinite(flow) and p.q_min <= flow <= p.q_max):
+            raise ValueError(f"manual_flow must be a finite number in [{p.q_min}, {p.q_max}] m^3/s, got {flow!r}")
+        self.manual_flow = float(flow)
+
+    def _apply_schedule(self, t: float) -> str:
+        """The operator actions due at ``t``; the text of the switches they made."""
+        events = []
+        while self.schedule and self.schedule[0].t <= t + TIME_TOLERANCE:
+            action = self.schedule.pop(0)
+            events.append(self.switch(action.mode))
+            if action.mode == MANUAL:
+                self.set_manual_flow(action.manual_flow)
+        return "; ".join(e for e in events if e)
 
     def set_reference(self, profile: ReferenceProfile) -> str:
         """Use ``profile`` from now on, clipped into the level bounds; returns a warning
@@ -109,12 +146,17 @@ class ControllerSupervisor:
         """The input of the sample at time ``t`` [s] (see the module docstring); ``age`` [s]
         of ``estimate``, ``measured_at`` [s, the clock of ``t``] the time of the measurement it
         was corrected with (None: not known, taken as current)."""
-        model = design_model(self.mode)
+        mode_event = self._apply_schedule(t)
+        model = design_model(self.auto_mode)
         u_prev = self._previous_input(estimate, model, measured_at)
         r = None if self.reference is None else self.reference.preview(t, self.settings.N, self.params.T_s)
-        if estimate is None or age > self.estimate_timeout:
-            if self.last_flow is not None:  # a stale estimate's applied flow is as old as it
-                u_prev = self.last_flow
+        stale = estimate is None or age > self.estimate_timeout
+        if stale and self.last_flow is not None:  # a stale estimate's applied flow is as old as it
+            u_prev = self.last_flow
+        if self.mode == MANUAL:
+            solution = self._manual_solution(u_prev, "estimate stale" if stale else "")
+            severity = WARN if stale else OK
+        elif stale:
             why = "estimate stale" if estimate is not None else "no estimate"
             solution, severity = self._safe_solution(u_prev, r, estimate, model, why), ERROR
         elif r is None:
@@ -130,7 +172,7 @@ class ControllerSupervisor:
         return Decision(u, u_prev, solution, severity,
                         estimate.level[model] if estimate is not None else math.nan,
                         estimate.disturbance[model] if estimate is not None else math.nan,
-                        float(r[0]) if r is not None else math.nan)
+                        float(r[0]) if r is not None else math.nan, mode_event)
 
     def _previous_input(self, estimate: StateEstimate | None, model: str, measured_at: float | None) -> float:
         if estimate is not None and estimate.applied_flow is not None:
@@ -167,6 +209,14 @@ class ControllerSupervisor:
                            solver_status=solution.solver_status, iterations=solution.iterations, cost=math.nan,
                            solve_time=solution.solve_time, levels=solution.levels, inputs=solution.inputs)
 
+    def _manual_solution(self, u_prev: float, note: str) -> MPCSolution:
+        if self.manual_flow is None:
+            self.manual_flow = min(max(u_prev, self.params.q_min), self.params.q_max)
+        u = safe_input(self.manual_flow, u_prev, self.params, self.settings)
+        return MPCSolution(u=u, success=True, status="manual" + (f" ({note})" if note else ""),
+                           solver_status="not solved", iterations=0, cost=math.nan, solve_time=0.0,
+                           levels=np.array([]), inputs=np.array([]))
+
     def _safe_solution(self, u_prev: float, r: np.ndarray | None, estimate: StateEstimate | None, model: str,
                        why: str) -> MPCSolution:
         target = u_prev
@@ -175,3 +225,8 @@ class ControllerSupervisor:
         u = safe_input(target, u_prev, self.params, self.settings)
         return MPCSolution(u=u, success=False, status=f"safe input: {why}", solver_status="not solved", iterations=0,
                            cost=math.nan, solve_time=0.0, levels=np.array([]), inputs=np.array([]))
+
+
+def _check_mode(mode: str) -> None:
+    if mode not in CONTROLLER_MODES:
+        raise ValueError(f"mode must be one of {', '.join(CONTROLLER_MODES)}, got {mode!r}")

@@ -6,6 +6,9 @@ carries; its design model says which offset-free filter feeds it (SPEC sections 
 
 * ``nonlinear``: the Euler model x+ = x + T_s*(u + d - k_v*sqrt(x))/A(x), state h;
 * ``linear``: the ZOH linearisation at (h_L, q_L), state dh = h - h_L.
+
+Besides the automatic modes the controller has ``manual`` (the operator's flow, no solve):
+it has no design model of its own; the estimator keeps the filter of the mode before it.
 """
 from __future__ import annotations
 
@@ -19,6 +22,10 @@ MODE_DESIGN_MODEL = {
     "ltv": "nonlinear",  # successive linearisation of the Euler model along the last plan (OSQP), SPEC 7
 }
 MODES = tuple(MODE_DESIGN_MODEL)
+#: The operator's mode: the flow ``manual_flow``, no controller solves.
+MANUAL = "manual"
+#: What the controller's ``mode`` and ``controller_mode`` take: the automatic modes and manual.
+CONTROLLER_MODES = (*MODES, MANUAL)
 
 
 def design_model(mode: str) -> str:
