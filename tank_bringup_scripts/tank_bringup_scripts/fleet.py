@@ -50,6 +50,7 @@ from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 
+from tank_bringup_scripts.live_options import add_live_arguments, start_live
 from tank_bringup_scripts.run import DEFAULT_DOMAIN_ID, Stack, stack_environment
 from tank_plant.modes import MODES
 from tank_plant.ros.delivery import WithMessageInfo
@@ -320,6 +321,8 @@ class Fleet:
                 sys.executable, "-m", "tank_bringup_scripts.fleet", "--worker", f"{part.start}-{part[-1]}",
                 "--mode", self.args.mode, "--nodes", nodes, "--executor", self.args.executor,
                 "--log-level", self.args.log_level, *(["--parameter-services"] if self.args.parameter_services else [])])
+        if self.args.live:
+            start_live(self.stack, self.args, [f"/tank{i}" for i in range(1, self.tanks + 1)], [])
 
     def check(self, stop: dict) -> None:
         if stop["signal"] is not None:
@@ -451,6 +454,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--timeout", type=float, default=STARTUP_TIMEOUT,
                         help="wall seconds allowed until every tank has published a flow")
     parser.add_argument("--log-level", default="warn", help="ROS log level of the children's nodes")
+    add_live_arguments(parser)
     parser.add_argument("--worker", help=argparse.SUPPRESS)  # FIRST-LAST: run as one child of a fleet
     return parser
 

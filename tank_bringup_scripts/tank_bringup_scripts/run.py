@@ -30,6 +30,7 @@ from pathlib import Path
 import yaml
 
 from tank_bringup_scripts.cli import add_configuration_arguments, configuration_files, parse_configuration
+from tank_bringup_scripts.live_options import add_live_arguments, start_live
 from tank_plant.modes import MODES
 from tank_plant.params import package_config
 from tank_plant.simulator import DisturbanceProfile
@@ -177,7 +178,7 @@ def run_parameters(args: argparse.Namespace, config, bag: Path | None) -> dict:
     s, sc = config.settings, config.scenario
     # the nodes that must subscribe to every topic before the plant starts: the recorder, and
     # those of --wait-for-subscriber (each node's first messages reach them too)
-    subscribers = (["recorder"] if bag is not None else []) + args.wait_for_subscriber
+    subscribers = (["recorder"] if bag is not None else []) + (["live"] if args.live else []) + args.wait_for_subscriber
     nodes = {
         "/**": {"use_sim_time": sim_time},
         "/**/plant": {
@@ -217,7 +218,8 @@ def node_parameter_files(args: argparse.Namespace, config, run_file: Path) -> di
     mismatch: the plant's only), the run's file."""
     files = configuration_files(args.params_file, args.scenario)
     package = {"recorder": [], "reference_publisher": [files["scenario"][0]], "estimator": [files["estimator"][0]],
-               "controller": [files["controller"][0]], "plant": [str(Path(files["tank"][0]).with_name("plant.yaml"))]}
+               "controller": [files["controller"][0]], "plant": [str(Path(files["tank"][0]).with_name("plant.yaml"))],
+               "live": [files["controller"][0]]}
     return {node: [files["tank"][0], *own, *args.params_file, *(config.plant_files if node == "plant" else []),
                    str(run_file)] for node, own in package.items()}
 
@@ -255,6 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "and the controller; may be repeated")
     parser.add_argument("--timeout", type=float, default=120.0, help="wall seconds allowed for start-up")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    add_live_arguments(parser)
     add_configuration_arguments(parser)
     return parser
 
@@ -300,6 +303,7 @@ def main(argv: list[str] | None = None) -> int:
         loop = ["--executor", LOCKSTEP_EXECUTOR] if args.clock == "lockstep" else []
         stack.start("estimator", "tank_estimator.estimator_node", common + params("estimator"), options=loop)
         stack.start("controller", "tank_mpc.controller_node", common + params("controller"), options=loop)
+        live = start_live(stack, args, [args.namespace], common + params("live")) if args.live else None
         plant = stack.start("plant", "tank_plant.plant_node", common + params("plant"), options=loop)
         monitor = Monitor(args.namespace, quiet=args.quiet)
 
@@ -311,7 +315,8 @@ def main(argv: list[str] | None = None) -> int:
                 raise RuntimeError("; ".join(f"node '{c.name}' died (exit code {c.process.returncode}):\n{c.tail()}" for c in dead))
 
         deadline = time.monotonic() + args.timeout
-        monitor.wait_until(lambda: (recorder is None or "recorder ready" in recorder.lines) and monitor.stack_ready,
+        monitor.wait_until(lambda: (recorder is None or "recorder ready" in recorder.lines) and monitor.stack_ready
+                           and (live is None or any(line.startswith("live ready") for line in live.lines)),
                            check, deadline, "the stack to connect")
         if args.clock != "realtime":
             monitor.start_plant(check, deadline)
