@@ -246,6 +246,9 @@ def run(results: dict) -> None:
         domain = DOMAIN_BASE + len(modes)
         ros["realtime"] = realtime_loop(domain, work)
         ros["fleet"] = fleet(domain + 1, work)
+    from bench import live_bench  # it builds on this module's observer and helpers
+
+    ros["live"] = live_bench.run()
     results["ros"] = ros
 
 
@@ -328,6 +331,10 @@ def markdown_lines(ros: dict) -> list[str]:
               f"| {fl['tanks']} | {fl['processes']} | {fl['startup_s']:.1f} | {fl['duration_s']:.0f} | {fl['samples']} | "
               f"{fl['missed_samples']} | {latency} | {fl['cpu_per_tank_sample_ms']:.2f} | {fl['rss_total_mb']:.0f} | "
               f"{fl['rss_per_tank_mb']:.1f} |"]
+    if "live" in ros:
+        from bench import live_bench
+
+        lines += ["", *live_bench.markdown_lines(ros["live"])]
     return lines + [""]
 
 

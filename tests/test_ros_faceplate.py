@@ -25,6 +25,7 @@ pytestmark = [pytest.mark.ros, pytest.mark.skipif(not Path(CHROMIUM).is_file(), 
     "Debian's chromium is not installed (as root: apt-get update && apt-get install -y chromium; .ci/run does it)"))]
 
 NS = "/tank"
+T_S = 2.0
 SETPOINT = 1.3
 MANUAL_FLOW = 0.03
 
@@ -60,10 +61,12 @@ def test_faceplate_in_a_browser(ros_env, tmp_path):
             wait_for(lambda: len(client.decoded(f"{NS}/true_level")) > 0, 30, "a true level through the server")
             level = float(page.get_attribute("#level", "data-level"))
             shown_at = float(page.get_attribute("#level", "data-time"))
-            wait_for(lambda: round(shown_at * 1e3) in {round(t / 1e6) for t, _ in client.decoded(f"{NS}/true_level")},
-                     10, "the true level of the sample the page shows")
-            true = {round(t / 1e6): m.data for t, m in client.decoded(f"{NS}/true_level")}
-            assert abs(level - true[round(shown_at * 1e3)]) <= 1e-3, (level, true[round(shown_at * 1e3)])
+            def true_levels():
+                return [(t / 1e9, m.data) for t, m in client.decoded(f"{NS}/true_level")]
+            wait_for(lambda: any(t >= shown_at for t, _ in true_levels()), 10, "the true level of the page's sample")
+            t_true, true = min(true_levels(), key=lambda tm: abs(tm[0] - shown_at))
+            assert abs(t_true - shown_at) < T_S / 2, (t_true, shown_at)  # the same sample
+            assert abs(level - true) <= 1e-3, (level, true)
 
             page.fill("#setpoint", str(SETPOINT))
             page.click("#setpoint-form button")
