@@ -92,13 +92,11 @@ class RateLimit:
 
 
 class ClientState:
-    """What the server keeps of one client: its publication and status rate limits, and how
-    many refusals went without a status message since the last one."""
+    """What the server keeps of one client: its publication and status rate limits, how many
+    refusals went without a status message since the last one, and when it was last heard of."""
 
-    def __init__(self) -> None:
+    def __init__(self, now: float) -> None:
         self.messages = RateLimit(RATE, BURST)
         self.statuses = RateLimit(STATUS_RATE, STATUS_BURST)
         self.unreported = 0
-
-    def last_seen(self) -> float:
-        return max(self.messages.last, self.statuses.last)
+        self.seen = now

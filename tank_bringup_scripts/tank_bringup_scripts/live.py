@@ -142,9 +142,14 @@ class LiveNode(Node):
     def _client(self, client_id: int, now: float) -> ClientState:
         """The state of a client (see MAX_REMEMBERED); called with the lock held."""
         if client_id not in self._client_states and len(self._client_states) >= MAX_REMEMBERED:
-            for key in [k for k, c in self._client_states.items() if now - c.last_seen() > FORGET_AFTER]:
+            gone = {k for k, c in self._client_states.items() if now - c.seen > FORGET_AFTER}
+            for key in gone:
                 del self._client_states[key]
-        return self._client_states.setdefault(client_id, ClientState())
+            for key in [k for k in self._client_channels if k[0] in gone]:
+                del self._client_channels[key]
+        client = self._client_states.setdefault(client_id, ClientState(now))
+        client.seen = now
+        return client
 
     def refuse(self, client_id: int, kind: str, reason: str) -> None:
         """A refused client input: a status message to the clients and a WARN on /diagnostics,
@@ -166,12 +171,13 @@ class LiveNode(Node):
     # -- client publications ---------------------------------------------------------------------
     def advertise(self, client_id: int, channel) -> None:
         try:
-            namespace, command = advertised_command(channel.topic, channel.encoding, channel.schema_name,
-                                                    self.namespaces)
+            _, command = advertised_command(channel.topic, channel.encoding, channel.schema_name, self.namespaces)
         except ValueError as exc:
             self.refuse(client_id, "advertise", str(exc))
             return
-        self._client_channels[(client_id, channel.id)] = (channel.topic, command)
+        with self._lock:
+            self._client(client_id, time.monotonic())
+            self._client_channels[(client_id, channel.id)] = (channel.topic, command)
 
     def unadvertise(self, client_id: int, channel_id: int) -> None:
         self._client_channels.pop((client_id, channel_id), None)
