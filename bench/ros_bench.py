@@ -252,6 +252,9 @@ def run(results: dict) -> None:
         ros["realtime"] = realtime_loop(domain, work)
         ros["fleet"] = fleet(domain + 1, work)
         ros["fleet_cost"] = fleet_cost(domain + 2, work)
+    from bench import live_bench  # it builds on this module's observer and helpers
+
+    ros["live"] = live_bench.run()
     results["ros"] = ros
 
 
@@ -347,6 +350,10 @@ def markdown_lines(ros: dict) -> list[str]:
                   f"| middleware threads | {cost['middleware_threads_ms']:.3f} |",
                   f"| watcher (in the fleet a process of its own) | {cost['watcher_ms']:.3f} |",
                   f"| **process total (profiled)** | **{cost['cpu_per_tank_sample_ms']:.3f}** |"]
+    if "live" in ros:
+        from bench import live_bench
+
+        lines += ["", *live_bench.markdown_lines(ros["live"])]
     return lines + [""]
 
 
