@@ -15,6 +15,7 @@
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>std_srvs</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
@@ -38,6 +39,8 @@
   <exec_depend>distributed</exec_depend>
   <exec_depend>pyarrow</exec_depend>
   <exec_depend>tqdm</exec_depend>
+  <!-- The live view (tank_bringup_scripts.live): the official Foxglove SDK's WebSocket server. -->
+  <exec_depend>foxglove-sdk</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

@@ -196,7 +196,7 @@ def test_run_gives_the_plant_file_to_the_plant_node_only(tmp_path, scenario_args
     run_file = tmp_path / 'run.yaml'
     run_file.write_text(json.dumps(run.run_parameters(args, config, None)))  # JSON is YAML
     files = run.node_parameter_files(args, config, run_file)
-    assert set(files) == {'recorder', 'reference_publisher', 'estimator', 'controller', 'plant'}
+    assert set(files) == {'recorder', 'reference_publisher', 'estimator', 'controller', 'plant', 'live'}
     shipped = load_tank_parameters()
     for node, paths in files.items():
         tank = TankParameters.from_mapping(read_parameter_files(paths, node))

@@ -26,6 +26,7 @@ MODULE_DEPENDENCY = {
     "matplotlib": "python3-matplotlib", "casadi": "casadi-pip", "osqp": "osqp", "rosbags": "rosbags",
     "mcap": "mcap", "mcap_ros2": "mcap-ros2-support", "psutil": "python3-psutil",
     "dask": "dask", "distributed": "distributed", "pyarrow": "pyarrow", "tqdm": "tqdm",
+    "foxglove": "foxglove-sdk",
 }
 
 #: Names that requirements-ros.txt must not contain: a ROS stack or ROS tooling from PyPI beside
