@@ -1,17 +1,21 @@
-"""Isolation and security: the run script puts the stack in its own ROS domain with
-localhost-only discovery, so a publisher in another domain never reaches the plant; the
-nodes take ``--enclave``; with ROS 2 security enforced, a node without keys for its
-enclave does not start (it fails closed).
+"""Isolation and security: the run script puts the stack in its own ROS domain on this host
+only, so a publisher in another domain never reaches the plant; the nodes take ``--enclave``;
+with ROS 2 security enforced, a node without keys for its enclave does not start (it fails closed).
 
-A different host is simulated with a network namespace joined to this one by a veth pair
-(needs root and iproute2): a publisher there, on the stack's domain with subnet discovery
-and the stack's address as a static peer, must not reach the plant either.
+Another host is simulated by a network namespace with a /dev/shm of its own, joined to this one
+by a veth pair (needs root and iproute2): an intruder there, on the stack's domain with subnet
+discovery and this host's address as its static peer, matches no endpoint of a stack that the
+run script started with its defaults, in either direction, whether it started before the stack
+or after; it does match a stack started with ``--network-discovery`` (the control).
 """
 from __future__ import annotations
 
 import os
+import signal
 import sys
 import time
+from pathlib import Path
+from xml.etree import ElementTree
 
 import psutil
 import pytest
@@ -21,8 +25,9 @@ from std_msgs.msg import Float64
 from support.limits import T_S
 from support.netns import Hosts, cannot_make_netns
 from support.probe import Probe
-from support.processes import NodeProcess, start_node, stop_all, wait_for
+from support.processes import NodeProcess, network_environment, ros_environment, start_node, stop_all, wait_for
 from support.stacks import LockstepStack
+from tank_bringup_scripts.discovery import discovery_environment
 
 pytestmark = pytest.mark.ros
 
@@ -30,6 +35,7 @@ INTRUDER_DOMAIN = 0  # outside the tests' domains (1..100): the intruder disturb
 
 
 def test_stack_environment_defaults(monkeypatch):
+    from tank_bringup_scripts.discovery import LOCALHOST_PROFILE, NETWORK_PROFILE
     from tank_bringup_scripts.run import DEFAULT_DOMAIN_ID, build_parser, stack_environment
 
     monkeypatch.delenv("ROS_DOMAIN_ID", raising=False)
@@ -37,19 +43,52 @@ def test_stack_environment_defaults(monkeypatch):
     args = build_parser().parse_args([])
     assert args.network_discovery is False  # localhost only unless asked
     env = stack_environment(args.domain_id, not args.network_discovery)
-    assert env["ROS_DOMAIN_ID"] == str(DEFAULT_DOMAIN_ID) and env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+    assert env["ROS_DOMAIN_ID"] == str(DEFAULT_DOMAIN_ID) and env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SYSTEM_DEFAULT"
+    assert Path(env["FASTRTPS_DEFAULT_PROFILES_FILE"]).name == LOCALHOST_PROFILE
     monkeypatch.setenv("ROS_DOMAIN_ID", "17")
     assert stack_environment(None, True)["ROS_DOMAIN_ID"] == "17"  # the environment's domain ...
     assert stack_environment(33, True)["ROS_DOMAIN_ID"] == "33"  # ... unless --domain-id
+    # an exported range or profile changes neither mode
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    assert stack_environment(33, False)["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SUBNET"  # --network-discovery
+    monkeypatch.setenv("FASTRTPS_DEFAULT_PROFILES_FILE", str(Path(env["FASTRTPS_DEFAULT_PROFILES_FILE"])))
+    network = stack_environment(33, False)  # --network-discovery
+    assert network["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SUBNET"
+    assert Path(network["FASTRTPS_DEFAULT_PROFILES_FILE"]).name == NETWORK_PROFILE
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "SUBNET")
+    monkeypatch.setenv("FASTRTPS_DEFAULT_PROFILES_FILE", network["FASTRTPS_DEFAULT_PROFILES_FILE"])
+    assert stack_environment(33, True) == env | {"ROS_DOMAIN_ID": "33"}
 
 
-def _run(env, tmp_path) -> NodeProcess:
-    """The run script with the discovery range left to it (removed from its environment)."""
-    env = {k: v for k, v in env.items() if k != "ROS_AUTOMATIC_DISCOVERY_RANGE"}
-    return NodeProcess([sys.executable, "-m", "tank_bringup_scripts.run", "--duration", "4000", "--quiet",
-                        "--domain-id", env["ROS_DOMAIN_ID"]], env, tmp_path / "run.log")
+def test_both_profiles_have_the_same_discovery_and_writer_settings():
+    """The network profile is the default one without its transports and locators: the same
+    announcements, the same writer profiles."""
+    from tank_bringup_scripts.discovery import LOCALHOST_PROFILE, NETWORK_PROFILE
+    from tank_plant.params import package_config
+
+    def settings(name: str) -> list[str]:
+        root = ElementTree.parse(package_config("tank_bringup_scripts", name)).getroot()
+        ns = {"p": root.tag[1:].split("}")[0]}
+        rtps = root.find("p:participant/p:rtps", ns)
+        return [ElementTree.tostring(e, encoding="unicode").replace(" ", "").replace("\n", "")
+                for e in [rtps.find("p:builtin/p:discovery_config", ns), *root.findall("p:data_writer", ns)]]
+
+    def tags(name: str) -> set[str]:
+        return {e.tag.split("}")[1] for e in ElementTree.parse(package_config("tank_bringup_scripts", name)).iter()}
+
+    transport = {"transport_descriptors", "interfaceWhiteList", "userTransports", "useBuiltinTransports",
+                 "metatrafficUnicastLocatorList", "initialPeersList"}
+    assert settings(LOCALHOST_PROFILE) == settings(NETWORK_PROFILE)
+    assert len(settings(NETWORK_PROFILE)) == 3
+    assert transport <= tags(LOCALHOST_PROFILE)
+    assert not transport & tags(NETWORK_PROFILE)  # Fast DDS's own transports on every interface
+
+
+def _run(env, tmp_path, *options: str) -> NodeProcess:
+    """The run script (lockstep) with the discovery range and profile left to it (removed from
+    its environment), until stopped."""
+    env = {k: v for k, v in env.items() if k not in discovery_environment(network=False)}
+    return NodeProcess([sys.executable, "-m", "tank_bringup_scripts.run", "--duration", "1000000", "--quiet",
+                        "--domain-id", env["ROS_DOMAIN_ID"], *options], env, tmp_path / "run.log")
 
 
 def _check_untouched(inside: Probe) -> None:
@@ -79,7 +118,8 @@ def test_publisher_in_another_domain_does_not_reach_the_plant(ros_env, tmp_path)
         for child in psutil.Process(run.pid).children(recursive=True):
             environ = child.environ()
             assert environ["ROS_DOMAIN_ID"] == ros_env["ROS_DOMAIN_ID"], child.cmdline()
-            assert environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST", child.cmdline()
+            for variable, value in discovery_environment(network=False).items():
+                assert environ[variable] == value, child.cmdline()
         # positive control: a publisher in the stack's domain is matched by the plant at once
         control = Probe(ros_env, name="same_domain_control")
         try:
@@ -145,79 +185,194 @@ def test_enforced_security_without_keys_fails_closed(ros_env, tmp_path, node):
     assert f"enclaves/tank/{node}" in process.output()
 
 
-# -- another host: a network namespace -----------------------------------------------------------
+# -- another host: a network namespace with a /dev/shm of its own ----------------------------------
 
-NETNS = f"tankrel{os.getpid() % 10000}"
 SUBNET = "10.213.{}.{}"
-
+#: Wall seconds each intruder lives at least; the intruder started before its stack also lives
+#: this long once the stack applies flows.
+INTRUDER_LIFE = 20.0
+#: Wall seconds allowed for a stack to start and apply its first flows.
+STACK_START = 120.0
+#: Wall seconds between two looks at the graph of a stack's domain while an intruder lives.
+GRAPH_POLL = 0.25
 
 INTRUDER = r"""
-import sys, time
+import signal, time
 import rclpy
 from rclpy.node import Node
-from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Float64
 from tank_plant.ros.names import DATA_QOS
-rclpy.init()
+stop = []
+signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
+rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
 node = Node("remote_intruder")
 pub = node.create_publisher(Float64, "/tank/inlet_flow", DATA_QOS)
 got = []
-node.create_subscription(Float64, "/tank/true_level", lambda m: got.append(m.data), DATA_QOS)
-matched = 0
-end = time.monotonic() + float(sys.argv[1])
-while time.monotonic() < end:
-    pub.publish(Float64(data=0.0))
-    matched = max(matched, pub.get_subscription_count())
-    rclpy.spin_once(node, timeout_sec=0.05)
-print(f"intruder matched={matched} received={len(got)}", flush=True)
+sub = node.create_subscription(Float64, "/tank/true_level", lambda m: got.append(m.data), DATA_QOS)
+matched = publishers = 0
+nodes = set()
+print("intruder ready", flush=True)
+due = time.monotonic()
+while not stop:
+    if time.monotonic() >= due:  # the valve closed, 20 times a second
+        pub.publish(Float64(data=0.0))
+        due += 0.05
+    matched, publishers = max(matched, pub.get_subscription_count()), max(publishers, sub.get_publisher_count())
+    nodes.update(node.get_node_names())
+    if matched and publishers and got and "reached" not in nodes:
+        nodes.add("reached")
+        print("intruder reached the stack", flush=True)
+    rclpy.spin_once(node, timeout_sec=0.02)
+nodes -= {"reached", "remote_intruder"}
+print(f"intruder matched={matched} publishers={publishers} received={len(got)} nodes={','.join(sorted(nodes))}",
+      flush=True)
 node.destroy_node()
 rclpy.try_shutdown()
 """
 
 
-@pytest.mark.skipif(bool(cannot_make_netns()), reason=cannot_make_netns() or "ok")
-def test_publisher_on_another_host_does_not_reach_the_plant(ros_env, tmp_path):
-    """The 'other host' is a network namespace with a veth link to this one (10.213.x.2 <->
-    10.213.x.1); there, on the stack's domain, with subnet discovery and this side as a static
-    peer, a publisher of /tank/inlet_flow finds no subscriber and receives nothing. Control: a
-    listener on this side with subnet discovery does see the remote intruder's graph."""
+class Attack:
+    """In a ROS domain of its own: the run script (lockstep, until stopped) with its defaults or
+    ``--network-discovery``, the test's observer in the stack's domain, and an intruder on the
+    other host: default Fast DDS, subnet discovery, this host's address as its static peer."""
+
+    def __init__(self, logdir: Path, netns: str, here: str, network: bool) -> None:
+        self.logdir, self.netns, self.network = logdir, netns, network
+        logdir.mkdir(parents=True, exist_ok=True)
+        self.env = ros_environment()
+        self.intruder_env = {k: v for k, v in network_environment(self.env, [here]).items()
+                             if k not in ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_BUILTIN_TRANSPORTS")}
+        self.run: NodeProcess | None = None
+        self.inside: Probe | None = None
+        self.intruder: NodeProcess | None = None
+        self.intruder_start = self.flowing_since = None
+        self.seen_nodes: set[str] = set()  # every node name the observer's graph ever held
+        self.inlet_publishers: set[str] = set()  # the nodes of every publisher of /tank/inlet_flow it saw
+        self.true_level_subscribers: set[str] = set()
+        self.addresses: set[str] = set()  # the local addresses of the stack's sockets
+
+    def start_intruder(self) -> None:
+        self.intruder = NodeProcess([*Hosts.exec_prefix(self.netns, own_shm=True), sys.executable, "-c", INTRUDER],
+                                    self.intruder_env, self.logdir / "intruder.log", capture=True)
+        wait_for(lambda: "intruder ready" in self.intruder.lines or not self.intruder.alive(), 60, "the intruder")
+        assert self.intruder.alive(), self.intruder.output()[-2000:]
+        self.intruder_start = time.monotonic()
+
+    def start_stack(self) -> None:
+        self.run = _run(self.env, self.logdir, *(["--network-discovery"] if self.network else []))
+        self.inside = Probe(self.env, name="observer")
+        self.inside.subscribe("/diagnostics", DiagnosticArray)
+        self.inside.subscribe("/tank/applied_inlet_flow", Float64)
+
+    def flowing(self) -> bool:
+        assert self.run.alive(), self.run.output()[-3000:]
+        if self.flowing_since is None and self.inside.count("/tank/applied_inlet_flow") > 10:
+            self.flowing_since = time.monotonic()
+            stack = [psutil.Process(self.run.pid), *psutil.Process(self.run.pid).children(recursive=True)]
+            self.addresses = {c.laddr.ip for p in stack for c in p.net_connections(kind="inet")}
+        return self.flowing_since is not None
+
+    def look(self) -> None:
+        """Note what the observer's graph holds now."""
+        node = self.inside.node
+        self.seen_nodes.update(node.get_node_names())
+        self.inlet_publishers.update(i.node_name for i in node.get_publishers_info_by_topic("/tank/inlet_flow"))
+        self.true_level_subscribers.update(
+            i.node_name for i in node.get_subscriptions_info_by_topic("/tank/true_level"))
+
+    def reached(self) -> bool:
+        return "intruder reached the stack" in self.intruder.lines
+
+    def stop_intruder(self) -> dict[str, str]:
+        self.intruder.signal(signal.SIGTERM)
+        assert self.intruder.wait(30) == 0, self.intruder.output()[-2000:]
+        self.intruder_life = time.monotonic() - self.intruder_start
+        line = next(x for x in self.intruder.lines if x.startswith("intruder matched"))
+        self.summary = dict(field.split("=") for field in line.split()[1:])
+        return self.summary
+
+    def close(self) -> None:
+        stop_all([p for p in (self.intruder, self.run) if p is not None])
+        if self.inside is not None:
+            self.inside.close()
+
+
+@pytest.fixture(scope="module")
+def attacks(tmp_path_factory):
+    """Three attacks side by side, each in its own domain, the intruders on one other host:
+    "before" (the intruder up before the stack starts, living on INTRUDER_LIFE s once the stack
+    applies flows), "after" (started once the stack applies flows, INTRUDER_LIFE s) and the
+    control "network" (the stack with --network-discovery, the intruder started as in "after",
+    stopped once it reached the stack). While an intruder lives the observer notes the graph."""
+    base = tmp_path_factory.mktemp("attacks")
     x = os.getpid() % 200 + 20
     here, there = SUBNET.format(x, 1), SUBNET.format(x, 2)
+    netns = f"tankiso{os.getpid() % 10000}"
     with Hosts() as hosts:
-        hosts.host(NETNS, f"vr{os.getpid() % 100000}", there, here=here)
-        stack = LockstepStack(ros_env, tmp_path, levels=[0.8])
+        hosts.host(netns, f"vi{os.getpid() % 100000}", there, here=here)
+        runs = {name: Attack(base / name, netns, here, network=name == "network") for name in ("before", "after", "network")}
         try:
-            stack.wait_samples(10)
-            remote_env = {k: v for k, v in ros_env.items()}
-            remote_env.update(ROS_AUTOMATIC_DISCOVERY_RANGE="SUBNET", ROS_STATIC_PEERS=here)
-            remote = NodeProcess([*hosts.exec_prefix(NETNS), sys.executable, "-c", INTRUDER, "4"], remote_env,
-                                 tmp_path / "intruder.log", capture=True)
-            # control: a subnet-discovery participant on this side sees the intruder
-            control_env = dict(ros_env, ROS_AUTOMATIC_DISCOVERY_RANGE="SUBNET", ROS_STATIC_PEERS=there)
-            control = NodeProcess([sys.executable, "-c", _CONTROL, "4"], control_env, tmp_path / "control.log",
-                                  capture=True)
-            assert remote.wait(30) == 0, remote.output()[-2000:]
-            assert control.wait(30) == 0, control.output()[-2000:]
-            line = next(x for x in remote.lines if x.startswith("intruder"))
-            assert line == "intruder matched=0 received=0", line
-            assert "control sees remote_intruder" in control.lines, control.output()[-2000:]
-            _check_untouched(stack.probe)
+            runs["before"].start_intruder()
+            for attack in runs.values():
+                attack.start_stack()
+            deadline = time.monotonic() + STACK_START
+            while not all(a.flowing() for a in runs.values()):
+                assert time.monotonic() < deadline, f"timed out after {STACK_START} s waiting for the stacks' flows"
+                time.sleep(0.05)
+            for name in ("after", "network"):
+                runs[name].start_intruder()
+
+            def done(a: Attack) -> bool:
+                if a.network:
+                    return a.reached()
+                lived = time.monotonic() - a.intruder_start >= INTRUDER_LIFE
+                return lived and time.monotonic() - a.flowing_since >= INTRUDER_LIFE
+
+            living = dict(runs)
+            while living:
+                for name, attack in list(living.items()):
+                    assert attack.run.alive(), attack.run.output()[-3000:]
+                    if not attack.network:
+                        attack.look()
+                    if done(attack) or time.monotonic() - attack.intruder_start > 3 * INTRUDER_LIFE:
+                        attack.stop_intruder()
+                        del living[name]
+                time.sleep(GRAPH_POLL)  # a fixed period: asserting that nothing happens
+            yield runs
         finally:
-            stack.close()
+            for attack in runs.values():
+                attack.close()
 
 
-_CONTROL = r"""
-import sys, time
-import rclpy
-from rclpy.node import Node
-rclpy.init()
-node = Node("control_listener")
-end = time.monotonic() + float(sys.argv[1])
-seen = False
-while time.monotonic() < end and not seen:
-    seen = "remote_intruder" in node.get_node_names()
-    rclpy.spin_once(node, timeout_sec=0.1)
-print("control sees remote_intruder" if seen else "control sees nothing", flush=True)
-node.destroy_node()
-rclpy.try_shutdown()
-"""
+@pytest.mark.realtime
+@pytest.mark.skipif(bool(cannot_make_netns()), reason=cannot_make_netns() or "ok")
+@pytest.mark.parametrize("case", ["before", "after"])
+def test_intruder_on_another_host_matches_nothing_of_the_stack(attacks, case):
+    """The run script with its defaults: an intruder on another host, started before the stack
+    or after it, living INTRUDER_LIFE s beside it, matches no endpoint of the stack in either
+    direction (its publisher has no subscription, its subscription no publisher, its graph holds
+    no node of the stack, the observer's graph never holds the intruder), the stack's sockets
+    bind 127.0.0.1 only, and the plant applies exactly the controller's commands."""
+    attack = attacks[case]
+    assert attack.intruder_life >= INTRUDER_LIFE
+    assert attack.summary == {"matched": "0", "publishers": "0", "received": "0", "nodes": ""}, attack.summary
+    assert "remote_intruder" not in attack.seen_nodes | attack.true_level_subscribers, attack.seen_nodes
+    assert attack.inlet_publishers == {"controller"}, attack.inlet_publishers
+    assert {"plant", "controller"} <= attack.seen_nodes, attack.seen_nodes  # the observer did see the stack
+    assert attack.addresses == {"127.0.0.1"}, attack.addresses
+    _check_untouched(attack.inside)
+
+
+@pytest.mark.realtime
+@pytest.mark.skipif(bool(cannot_make_netns()), reason=cannot_make_netns() or "ok")
+def test_same_intruder_reaches_a_stack_with_network_discovery(attacks):
+    """The control: the same intruder does reach a stack started with --network-discovery, both
+    ways (the plant's subscription matched its publisher, it received the plant's true level),
+    and sees the stack's nodes."""
+    attack = attacks["network"]
+    assert attack.reached(), attack.intruder.output()[-2000:]
+    assert int(attack.summary["matched"]) >= 1 and int(attack.summary["publishers"]) >= 1, attack.summary
+    assert int(attack.summary["received"]) > 0, attack.summary
+    assert {"plant", "controller"} <= set(attack.summary["nodes"].split(",")), attack.summary
+    assert attack.addresses - {"127.0.0.1"}, attack.addresses  # it listens on the other interfaces too

@@ -24,7 +24,7 @@ import pytest
 
 from support.limits import Q_MAX, Q_MIN, T_S
 from support.netns import Hosts, cannot_make_netns
-from support.processes import Echo, NodeProcess, ros_environment, stop_all, wait_for
+from support.processes import Echo, NodeProcess, network_environment, ros_environment, stop_all, wait_for
 
 pytestmark = [pytest.mark.ros, pytest.mark.realtime]
 
@@ -189,8 +189,7 @@ class ThreeHosts(FleetRun):
                                             "--domain-id", env["ROS_DOMAIN_ID"]],
                                            dict(env, ROS_STATIC_PEERS=peers), logdir / f"{name}.log",
                                            prefix=hosts.exec_prefix(netns[name]))
-            self.echo = _echo(self.tanks, dict(env, ROS_AUTOMATIC_DISCOVERY_RANGE="SUBNET",
-                                               ROS_STATIC_PEERS=";".join(addresses.values())), logdir / "echo.log")
+            self.echo = _echo(self.tanks, network_environment(env, addresses.values()), logdir / "echo.log")
 
     def finish(self) -> None:
         self.ranges = {name: cs[0].environ()["ROS_AUTOMATIC_DISCOVERY_RANGE"] for name, cs in self.children.items()}

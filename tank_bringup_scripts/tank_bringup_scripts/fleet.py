@@ -28,8 +28,9 @@ and their resident memory at the end of the window RSS total and per tank [MB].
 ``--tanks`` takes a list (``20,50,100``): one fleet after the other, and the largest K
 with 0 missed samples. ``--json FILE`` writes all of it.
 
-Across machines: ``--network-discovery`` (ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET instead
-of LOCALHOST; ROS_STATIC_PEERS from the environment is passed on) and ``--nodes``, e.g.
+Across machines: ``--network-discovery`` (ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET and the
+network profile instead of the loopback-only one, see tank_bringup_scripts.discovery;
+ROS_STATIC_PEERS from the environment is passed on) and ``--nodes``, e.g.
 ``--nodes plants`` on one machine and ``--nodes estimators,controllers`` on another
 (controllers come with their reference publishers); ``--no-watch`` runs the nodes only,
 until SIGINT or SIGTERM.
@@ -50,7 +51,7 @@ from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 
-from tank_bringup_scripts.run import DEFAULT_DOMAIN_ID, Stack, stack_environment
+from tank_bringup_scripts.run import DEFAULT_DOMAIN_ID, Stack, clear_stale_domain, stack_environment
 from tank_plant.modes import MODES
 from tank_plant.ros.delivery import WithMessageInfo
 
@@ -463,6 +464,7 @@ def main(argv: list[str] | None = None) -> int:
     if (args.processes is not None and args.processes < 1) or args.duration <= 0.0 or args.warmup < 0.0:
         parser.error("--processes must be >= 1, --duration > 0 and --warmup >= 0")
     env = stack_environment(args.domain_id, not args.network_discovery)
+    clear_stale_domain(env)
     os.environ.update(env)  # the watcher joins the same domain
     logdir = Path(tempfile.mkdtemp(prefix="tank_fleet_"))
     stop = {"signal": None}

@@ -8,7 +8,8 @@ recorder matched, the controller has its reference), starts the plant, shows
 the progress (sim time, level, flow), and at the end or on Ctrl-C / SIGTERM
 stops every process (SIGINT, SIGKILL for any still running after 4.5 s) so the bag is finalized.
 Exits non-zero if a node died. By default the stack runs in its own ROS domain
-with localhost-only discovery.
+on this host only, in the transport (tank_bringup_scripts.discovery: UDP on 127.0.0.1 and
+shared memory); ``--network-discovery`` opens it to the subnet.
 """
 from __future__ import annotations
 
@@ -29,8 +30,9 @@ from pathlib import Path
 import yaml
 
 from tank_bringup_scripts.cli import add_configuration_arguments, configuration_files, parse_configuration
+from tank_bringup_scripts.discovery import discovery_environment
+from tank_bringup_scripts.shm import clear_stale_shared_memory
 from tank_plant.modes import MODES
-from tank_plant.params import package_config
 from tank_plant.simulator import DisturbanceProfile
 
 CLOCK_MODES = ("lockstep", "realtime", "accelerated")
@@ -45,10 +47,6 @@ STACK_DUMP_WAIT = 0.2
 #: Wall seconds between two looks at the stopping children.
 STOP_POLL = 0.02
 DEFAULT_DOMAIN_ID = 42
-#: Fast DDS profile (config/) the stack's processes discover each other with, unless the
-#: environment names one (FASTRTPS_DEFAULT_PROFILES_FILE): an announcement every 0.5 s.
-DISCOVERY_PROFILE = "fastdds_discovery.xml"
-DISCOVERY_PROFILE_VARIABLE = "FASTRTPS_DEFAULT_PROFILES_FILE"
 #: Lockstep: wall seconds the plant waits for a sample's command and the controller for a
 #: sample's estimate before going on without it.
 LOCKSTEP_PATIENCE = 10.0
@@ -163,11 +161,21 @@ class Stack:
 def stack_environment(domain_id: int | None, localhost_only: bool) -> dict[str, str]:
     env = dict(os.environ)
     env["ROS_DOMAIN_ID"] = str(domain_id if domain_id is not None else env.get("ROS_DOMAIN_ID", DEFAULT_DOMAIN_ID))
-    # explicit both ways: an exported LOCALHOST must not silently defeat --network-discovery
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST" if localhost_only else "SUBNET"
+    # explicit both ways: an exported range or profile must neither open the stack to the
+    # network nor silently defeat --network-discovery
+    env.update(discovery_environment(network=not localhost_only))
     env.setdefault("PYTHONUNBUFFERED", "1")
-    env.setdefault(DISCOVERY_PROFILE_VARIABLE, str(package_config("tank_bringup_scripts", DISCOVERY_PROFILE)))
     return env
+
+
+def clear_stale_domain(env: dict[str, str]) -> None:
+    """Remove the shared-memory files of the domain of ``env`` that no live process holds (a
+    killed run leaves them, see tank_bringup_scripts.shm), saying so on stderr."""
+    domain = int(env["ROS_DOMAIN_ID"])
+    removed = clear_stale_shared_memory(domain)
+    if removed:
+        print(f"removed {len(removed)} shared-memory files of ROS domain {domain} that no process holds "
+              f"(left by a killed process): {' '.join(removed)}", file=sys.stderr, flush=True)
 
 
 def run_parameters(args: argparse.Namespace, config, bag: Path | None) -> dict:
@@ -257,6 +265,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.bag and args.bag.exists():
         parser.error(f"--bag {args.bag} exists already; rosbag2 bags are never overwritten")
     env = stack_environment(args.domain_id, not args.network_discovery)
+    clear_stale_domain(env)
     os.environ.update(env)  # this process's own node joins the same domain
     workdir = Path(tempfile.mkdtemp(prefix="tank_run_"))
     run_file = workdir / "run.yaml"

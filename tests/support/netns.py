@@ -5,7 +5,7 @@ it made (links first: deleting this side's end of a veth pair deletes its peer t
 Each host is a namespace with loopback up and the far end ``<veth>b`` of a veth pair,
 addressed ``address/24``; this side's end ``<veth>a`` either holds an address of its
 own or is a port of a bridge (:meth:`Hosts.bridge`) that holds it. Commands run in a
-host with :meth:`Hosts.exec_prefix`.
+host with :meth:`Hosts.exec_prefix`, with a /dev/shm of its own if asked.
 """
 from __future__ import annotations
 
@@ -73,9 +73,14 @@ class Hosts:
         ip("-n", namespace, "link", "set", "lo", "up")
 
     @staticmethod
-    def exec_prefix(namespace: str) -> list[str]:
-        """The command prefix that runs a command in ``namespace``."""
-        return ["ip", "netns", "exec", namespace]
+    def exec_prefix(namespace: str, own_shm: bool = False) -> list[str]:
+        """The command prefix that runs a command in ``namespace``; with ``own_shm`` also in a
+        mount namespace of its own with an empty /dev/shm (a tmpfs), as on another machine:
+        Fast DDS's shared memory then links it to nothing on this side."""
+        prefix = ["ip", "netns", "exec", namespace]
+        if own_shm:
+            prefix += ["unshare", "--mount", "sh", "-c", 'mount -t tmpfs tmpfs /dev/shm && exec "$@"', "sh"]
+        return prefix
 
     def close(self) -> None:
         """Delete the links, then the namespaces, made so far (failures ignored)."""

@@ -1,10 +1,10 @@
 """Child processes of tests on real DDS, started with the run script's own launcher.
 
-Every test gets its own ROS domain (:func:`next_domain_id`, the ``ros_env`` fixture) with
-localhost-only discovery, and ``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``. That variable takes effect
-where a test widens the range to SUBNET (the simulated hosts: they share /dev/shm, so only UDP
-makes them separate hosts); with LOCALHOST, rmw_fastrtps sets up shared memory besides UDP
-whatever it says (measured: the nodes map their ``/dev/shm/fastrtps_port*`` files). A child is started by :class:`tank_bringup_scripts.run.Stack`,
+Every test gets its own ROS domain (:func:`next_domain_id`, the ``ros_env`` fixture) on this
+host only, as ``run`` gives its nodes (UDP on 127.0.0.1 and shared memory), and
+``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``. That variable takes effect where a test widens it to the
+network (:func:`network_environment`; the simulated hosts that share /dev/shm: only UDP makes
+them separate hosts). A child is started by :class:`tank_bringup_scripts.run.Stack`,
 as the run script starts its nodes: the venv's Python, its own session, its output in a
 log file, SIGINT when the test process dies; and it is always stopped: SIGINT, then
 SIGKILL after a timeout.
@@ -24,8 +24,9 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-from tank_bringup_scripts.run import DISCOVERY_PROFILE, DISCOVERY_PROFILE_VARIABLE, Stack
-from tank_plant.params import package_config
+from tank_bringup_scripts.discovery import PROFILE_VARIABLE, RANGE_VARIABLE, discovery_environment
+from tank_bringup_scripts.run import Stack
+from tank_bringup_scripts.shm import clear_stale_shared_memory
 
 REPO = Path(__file__).resolve().parents[2]
 #: The runnable stand-ins of this package (echo.py, topic_pub.py, burst.py, tanks.py).
@@ -41,7 +42,7 @@ NODE_MODULES = {
     "recorder": "tank_bringup_scripts.recorder",
 }
 #: Discovery variables of a test's domain (:func:`ros_environment`), for rclpy in the test process.
-DOMAIN_VARIABLES = ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTDDS_BUILTIN_TRANSPORTS", DISCOVERY_PROFILE_VARIABLE)
+DOMAIN_VARIABLES = ("ROS_DOMAIN_ID", RANGE_VARIABLE, "FASTDDS_BUILTIN_TRANSPORTS", PROFILE_VARIABLE)
 
 _domains = itertools.count((os.getpid() * 7) % 90)
 _held: dict[int, object] = {}  # domain id -> the open lock file that reserves it for this process
@@ -51,7 +52,7 @@ def next_domain_id() -> int:
     """A ROS domain for one test: 1..100, different for consecutive tests of a run and
     never one that another test session on this machine holds (a lock file per domain,
     kept for the life of this process); cleared of the shared-memory files its earlier
-    nodes left (:func:`clear_stale_shared_memory`)."""
+    nodes left (:func:`tank_bringup_scripts.shm.clear_stale_shared_memory`)."""
     for _ in range(400):
         domain = 1 + next(_domains) % 100
         if domain not in _held:
@@ -67,62 +68,24 @@ def next_domain_id() -> int:
     raise RuntimeError("no free ROS domain: other test sessions hold them all")
 
 
-#: Fast DDS's port mapping (RTPS): the ports of domain d are PORT_BASE + DOMAIN_GAIN * d + [0, DOMAIN_GAIN).
-PORT_BASE, DOMAIN_GAIN = 7400, 250
-SHM = Path("/dev/shm")
-
-
-def _shm_in_use() -> set[str]:
-    """The names of the /dev/shm files that a live process maps or holds open."""
-    used = set()
-    for proc in Path("/proc").iterdir():
-        if not proc.name.isdigit():
-            continue
-        try:
-            used.update(line.rsplit("/", 1)[-1].strip() for line in (proc / "maps").read_text().splitlines()
-                        if " /dev/shm/" in line)
-            for fd in (proc / "fd").iterdir():
-                target = os.readlink(fd)
-                if target.startswith("/dev/shm/"):
-                    used.add(target[len("/dev/shm/"):])
-        except OSError:  # gone meanwhile, or not ours to read
-            continue
-    return used
-
-
-def clear_stale_shared_memory(domain: int) -> list[str]:
-    """Remove the files of the domain's Fast DDS shared-memory ports (``fastrtps_portP``, its
-    ``_el`` lock, its ``sem.fastrtps_portP_mutex``) that no live process uses; returns their
-    names. A node killed with SIGKILL leaves them behind, its port's interprocess mutex
-    sometimes locked; a later node of the same domain that got the same port then hung
-    pushing to it (seen: the reference publisher in ``destroy_node``, 4.5 s after SIGINT,
-    SIGKILLed by the run script). Fast DDS makes the files again for the next participant."""
-    ports = range(PORT_BASE + DOMAIN_GAIN * domain, PORT_BASE + DOMAIN_GAIN * (domain + 1))
-    stale = [name for port in ports for name in (f"fastrtps_port{port}", f"fastrtps_port{port}_el",
-                                                  f"sem.fastrtps_port{port}_mutex") if (SHM / name).exists()]
-    if not stale:
-        return []
-    used = _shm_in_use()
-    removed = []
-    for name in stale:
-        if name not in used:
-            (SHM / name).unlink(missing_ok=True)
-            removed.append(name)
-    return removed
-
-
 def ros_environment(domain_id: int | None = None) -> dict[str, str]:
-    """The environment of a test's child processes: its own domain, localhost discovery, UDPv4,
-    the stack's discovery profile (as ``run`` gives its nodes)."""
+    """The environment of a test's child processes: its own domain, on this host only as ``run``
+    gives its nodes (tank_bringup_scripts.discovery), UDPv4 where a test widens it to the network."""
     env = dict(os.environ)
     env.update({
         "ROS_DOMAIN_ID": str(next_domain_id() if domain_id is None else domain_id),
-        "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
         "FASTDDS_BUILTIN_TRANSPORTS": "UDPv4",
         "PYTHONUNBUFFERED": "1",
-        DISCOVERY_PROFILE_VARIABLE: str(package_config("tank_bringup_scripts", DISCOVERY_PROFILE)),
+        **discovery_environment(network=False),
     })
     return env
+
+
+def network_environment(env: dict[str, str], peers: Iterable[str] = ()) -> dict[str, str]:
+    """``env`` opened to the network as ``--network-discovery`` opens the stack (the range SUBNET,
+    the network profile), with ``peers`` as ROS_STATIC_PEERS. Only for child processes: Fast DDS
+    reads the profile once per process, at its first participant."""
+    return dict(env, ROS_STATIC_PEERS=";".join(peers), **discovery_environment(network=True))
 
 
 def wait_for(condition: Callable[[], bool], timeout: float, what: str, poll: float = 0.02) -> None:
