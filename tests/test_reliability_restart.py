@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import sys
+from pathlib import Path
 
 import psutil
 import pytest
@@ -29,12 +30,19 @@ def _run(env: dict[str, str], log, duration: float) -> NodeProcess:
 
 
 def _kill_whole_stack(run: NodeProcess) -> None:
-    """SIGKILL to the run script and all its children at once (no SIGINT reaches them first)."""
+    """SIGKILL to the run script and all its children at once (no SIGINT reaches them first);
+    then the participants' own segments they leave (``fastrtps_<id>``, 0.5 MB each, named after
+    no domain) are removed, the port files left for the next run."""
     stack = [psutil.Process(run.pid), *psutil.Process(run.pid).children(recursive=True)]
+    segments = {Path(m.path).name for p in stack for m in p.memory_maps()
+                if m.path.startswith(f"{SHM}/fastrtps_") and "_port" not in m.path}
     for process in stack:
         process.kill()
     psutil.wait_procs(stack, timeout=10)
     run.process.wait(10)
+    segments |= {f"{name}_el" for name in segments}
+    for name in segments - shm_in_use():
+        (SHM / name).unlink(missing_ok=True)
 
 
 def test_new_run_works_after_kill_9_of_the_whole_stack(tmp_path):
