@@ -79,7 +79,8 @@ READ_ONLY = {
                   ("estimator.initial_covariance_level", 1.0)],
     "plant": [("sample_time", -1.0), ("tank.inlet_flow_min", 2 * TANK.q_max), ("clock_mode", "lockstep"),
               ("initial_level", 1.0), ("noise_std", 0.1), ("stop_time", 10.0),
-              ("disturbance_profile.times", [5.0]), ("disturbance_profile.values", [0.01])],
+              ("disturbance_profile.times", [5.0]), ("disturbance_profile.values", [0.01]),
+              ("command_sources", "any")],
 }
 
 
@@ -250,6 +251,7 @@ BAD_FILES = [
     ("plant", {"failsafe_flow": TANK.q_max + 0.4}, "failsafe_flow"),
     ("plant", {"command_timeout": -1.0}, "command_timeout"),
     ("plant", {"clock_mode": "fast"}, "clock_mode"),
+    ("plant", {"command_sources": "all"}, "command_sources"),
     ("plant", {"initial_level": TANK.h_max + 1.0}, "initial_level"),
 ]
 

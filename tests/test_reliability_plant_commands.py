@@ -1,5 +1,6 @@
-"""Bad commands at the plant (a real process, lockstep): the test plays the controller and
-answers each sample's level with a command from a schedule. Non-finite commands are
+"""Bad commands at the plant (a real process, lockstep): the test plays the controller (the
+plant takes its commands with ``command_sources: any``) and answers each sample's level with
+a command from a schedule. Non-finite commands are
 ignored (the valve holds the last valid one), out-of-range ones clamped into [q_min, q_max],
 both counted on /diagnostics; no valid command for ``command_timeout`` drives the valve to
 ``failsafe_flow`` until a valid command comes again.
@@ -34,7 +35,8 @@ def run_plant(env, logdir, schedule: list, **params) -> tuple[list[float], list[
     n = len(schedule)
     step_timeout = SKIP_TIMEOUT if any(c is SKIP for c in schedule) else ANSWER_TIMEOUT
     plant = start_node("plant", env, logdir, {"clock_mode": "lockstep", "lockstep.step_timeout": step_timeout,
-                                              "lockstep.autostart": False, "stop_time": n * T_S, **params})
+                                              "lockstep.autostart": False, "stop_time": n * T_S, "command_sources": "any",
+                                              **params})
     probe = Probe(env)
     try:
         pub = probe.publisher("/tank/inlet_flow", Float64)

@@ -22,7 +22,8 @@ WAITING = re.compile(r"\[WARN\] \[([0-9.]+)\] \[tank\.plant\]: waiting for the f
 
 
 def test_plant_logs_waiting_failsafe_engaged_and_released(ros_env, tmp_path, stop_at_teardown):
-    plant = start_node("plant", ros_env, tmp_path, params={"clock_mode": "realtime", "command_timeout": 0.5, **FAST})
+    plant = start_node("plant", ros_env, tmp_path, params={"clock_mode": "realtime", "command_timeout": 0.5,
+                                                            "command_sources": "any", **FAST})
     stop_at_teardown.append(plant)
     wait_for(lambda: "fail-safe engaged" in plant.output(), 30, "the plant's fail-safe log")
     wait_for(lambda: len(WAITING.findall(plant.output())) >= 2, 3 * WAITING_LOG_PERIOD, "the second waiting WARN")

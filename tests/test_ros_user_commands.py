@@ -128,9 +128,12 @@ def test_readme_reference_commands_take_effect_every_time(ros_env, tmp_path, sto
 
 
 def test_readme_inlet_flow_command_drives_the_plant(ros_env, tmp_path, stop_at_teardown):
+    """The plant started to take commands by hand (``command_sources: any``), the controller
+    absent: the README's command drives the valve and holds off the fail-safe."""
     args = readme_commands()[f"{NS}/inlet_flow"]
     flow = yaml.safe_load(args[-1])["data"]
-    plant = start_node("plant", ros_env, tmp_path, {"clock_mode": "realtime", "initial_flow": 0.0}, namespace=NS)
+    plant = start_node("plant", ros_env, tmp_path, {"clock_mode": "realtime", "initial_flow": 0.0,
+                                                    "command_sources": "any"}, namespace=NS)
     stop_at_teardown.append(plant)
     client = Probe(ros_env, "readme_probe")
     try:

@@ -13,6 +13,7 @@
       values: [0.0]               #   values[i] from times[i] on (0 before times[0])
     noise_std: 0.0                # measurement noise [m]
     seed: 0                       # of the measurement noise
+    command_sources: controller   # whose inlet_flow commands are applied: controller (this namespace's) | any (read-only)
     command_timeout: 6.0          # no command for this long [s] -> valve to failsafe_flow
     failsafe_flow: 0.0            # [m^3/s]; 0 closes the inlet
     stop_time: 0.0                # sim time [s] at which the plant stops and exits; 0 runs forever (read-only)

@@ -2,7 +2,8 @@
 
 Publishes, at every sample t_k = k*T_s, in this order: ``applied_inlet_flow``
 (the mean flow applied since the previous sample), ``level`` (measured) and
-``true_level``; applies the last command received on ``inlet_flow``.
+``true_level``; applies the last command received on ``inlet_flow`` from its own
+namespace's controller (parameter ``command_sources``, see tank_plant.command_source).
 
 Clock modes (parameter ``clock_mode``, read-only):
 
@@ -34,12 +35,14 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
+from tank_plant.command_source import COMMAND_SOURCES, REFRESH_INTERVAL, CommandSources, Publisher
 from tank_plant.params import package_config, read_parameter_files
 from tank_plant.process import PlantProcess, ValveSettings
 from tank_plant.estimate import finite_float
 from tank_plant.ros.diagnostics import diagnostic_array, diagnostic_status
 from tank_plant.ros.graph import publishers_matched, subscribed_by
 from tank_plant.ros.names import DATA_QOS, DEFAULT_NAMESPACE, Topics
+from tank_plant.ros.sender import SubscriptionWithSender
 from tank_plant.ros.parameters import (
     accepted, check_choices, declare_parameters, declare_tank_parameters, rejected,
 )
@@ -58,6 +61,8 @@ WATCHDOG_PERIOD = 0.005
 #: Until the first command: checked this often, logged at most once per WAITING_LOG_PERIOD [wall s].
 WAITING_CHECK_PERIOD = 0.5
 WAITING_LOG_PERIOD = 5.0
+#: A refused command is logged at most once per this long [wall s].
+REFUSAL_LOG_PERIOD = 1.0
 
 
 PLANT_SPECS = [
@@ -73,11 +78,14 @@ PLANT_SPECS = [
     Setting("disturbance_profile.values", "its values [m^3/s], each from its breakpoint on", kind=list, read_only=True),
     Setting("noise_std", "measurement noise standard deviation [m]", minimum=0.0, maximum=1.0, read_only=True),
     Setting("seed", "seed of the measurement noise", minimum=0, read_only=True),
+    Setting("command_sources", "whose inlet_flow commands are applied: controller (the publisher of this "
+            "namespace's controller node) | any (every publisher: commands by hand)", read_only=True,
+            choices=COMMAND_SOURCES, kind=str),
     Setting("command_timeout", "no valid command for this long [s] -> fail-safe flow", minimum=1e-3),
     Setting("failsafe_flow", "fail-safe inlet flow [m^3/s] (0 closes the inlet)", minimum=0.0),
     Setting("stop_time", "sim time [s] at which the plant stops and exits; 0 runs forever", minimum=0.0, read_only=True),
-    Setting("lockstep.autostart", "lockstep and accelerated: start once a controller and an estimator are "
-                  "connected (false: wait for ~/start)", read_only=True),
+    Setting("lockstep.autostart", "lockstep and accelerated: start once a controller (one command_sources "
+                  "takes) and an estimator are connected (false: wait for ~/start)", read_only=True),
     Setting("lockstep.wait_for_subscribers", "lockstep and accelerated: node names (e.g. recorder) that must "
                   "subscribe to every plant topic before it starts", read_only=True),
     Setting("lockstep.step_timeout", "lockstep: wall seconds to wait for a sample's command", minimum=1e-3, maximum=60.0),
@@ -114,7 +122,8 @@ class PlantNode(Node):
         self.pub_applied = self.create_publisher(Float64, Topics.APPLIED_FLOW, DATA_QOS)
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, Topics.DIAGNOSTICS, DATA_QOS)
         self.pub_clock = None if self.mode == "realtime" else self.create_publisher(ClockMsg, Topics.CLOCK, DATA_QOS)
-        self.sub_command = self.create_subscription(Float64, Topics.INLET_FLOW, self._on_command, DATA_QOS)
+        self.sub_command = SubscriptionWithSender(self, Float64, Topics.INLET_FLOW, DATA_QOS, self._on_command)
+        self.sources = CommandSources(values["command_sources"], self.get_namespace(), self._command_publishers)
 
         self.k = 0
         self.sim_time = Time()  # of the current sample (sim-time modes), also in real time: k*T_s
@@ -122,6 +131,8 @@ class PlantNode(Node):
         self._last_warning = ""
         self._failsafe_logged = False
         steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.settle_timer = self.create_timer(REFRESH_INTERVAL, self._on_settle, clock=steady)
+        self.settle_timer.cancel()
         self.waiting_timer = self.create_timer(WAITING_CHECK_PERIOD, self._on_waiting_for_command, clock=steady)
         if self.mode == "realtime":
             self._wall_start = time.monotonic()
@@ -205,6 +216,7 @@ class PlantNode(Node):
             {"clock_mode": self.mode, "sim_time_s": self.t, "sample": self.k, "level_m": p.tank.h,
              "inlet_flow_m3s": p.flow, "failsafe_active": p.failsafe_active,
              "commands_clamped": p.commands_clamped, "commands_ignored": p.commands_ignored,
+             "commands_refused": self.sources.refused, "command_sources": self.sources.policy,
              "spilled_volume_m3": p.tank.spilled_volume},
         )
         msg = diagnostic_array(self, status)
@@ -212,7 +224,34 @@ class PlantNode(Node):
         self.pub_diagnostics.publish(msg)
         self._last_warning = ""
 
-    def _on_command(self, msg: Float64) -> None:
+    def _command_publishers(self) -> list[Publisher]:
+        return [Publisher(bytes(i.endpoint_gid), i.node_name, i.node_namespace)
+                for i in self.get_publishers_info_by_topic(self.sub_command.topic_name)]
+
+    def _on_command(self, msg: Float64, gid: bytes) -> None:
+        refused = self.sources.refused
+        for command in self.sources.offer(msg, gid, time.monotonic(), self.sub_command.get_publisher_count()):
+            self._apply_command(command)
+        self._report_refusals(refused)
+        if self.sources.pending and self.settle_timer.is_canceled():
+            self.settle_timer.reset()
+
+    def _on_settle(self) -> None:
+        """Commands waiting for the graph to name their publisher's node: applied or refused."""
+        refused = self.sources.refused
+        for command in self.sources.settle(time.monotonic(), self.sub_command.get_publisher_count()):
+            self._apply_command(command)
+        self._report_refusals(refused)
+        if not self.sources.pending:
+            self.settle_timer.cancel()
+
+    def _report_refusals(self, before: int) -> None:
+        if self.sources.refused != before:
+            self._last_warning = (f"refused inlet_flow command from {self.sources.last_refused}: only "
+                                  f"{self.sources.controller} commands the valve (command_sources: {self.sources.policy})")
+            self.get_logger().warning(self._last_warning, throttle_duration_sec=REFUSAL_LOG_PERIOD)
+
+    def _apply_command(self, msg: Float64) -> None:
         value = finite_float(msg.data)
         reason = self.process.command(msg.data if value is None else value, self._command_time())
         self._log_valve_state()
@@ -283,8 +322,17 @@ class PlantNode(Node):
         """A controller and an estimator are connected, every publisher is matched with the
         subscriptions it has discovered, and the nodes named in ``lockstep.wait_for_subscribers``
         (e.g. the recorder) subscribe to every topic the plant publishes."""
-        return (self.sub_command.get_publisher_count() > 0 and self._estimator_discovered() and publishers_matched(self)
+        return (self._controller_connected() and self._estimator_discovered() and publishers_matched(self)
                 and subscribed_by(self, self._own_publishers(), self.wait_for_subscribers))
+
+    def _controller_connected(self) -> bool:
+        """A publisher of the command topic is matched and the graph shows the controller's
+        (``command_sources`` any: any publisher), so its first command is applied."""
+        matched = self.sub_command.get_publisher_count()
+        if matched == 0:
+            return False
+        self.sources.refresh(time.monotonic(), matched)
+        return self.sources.controller_known()
 
     def _estimator_discovered(self) -> bool:
         """A node subscribes to both the level and the applied inlet flow (an estimator needs
@@ -369,6 +417,11 @@ class PlantNode(Node):
         elif now - self._clock_sent > CLOCK_REPEAT:
             self._clock_sent = now
             self._publish_clock()
+
+
+    def destroy_node(self) -> None:
+        self.sub_command.destroy()
+        super().destroy_node()
 
 
 def main(args: list[str] | None = None) -> int:

@@ -12,6 +12,6 @@
 * :mod:`support.netns`: simulated hosts (network namespaces on veth links), removed after use.
 * Runnable stand-ins, started by path (``python tests/support/echo.py ...``):
   ``echo.py`` (``ros2 topic echo``), ``topic_pub.py`` (``ros2 topic pub``), ``burst.py`` (a burst
-  of messages), ``flood.py`` (a hostile reference client), ``tanks.py`` (several tanks composed
-  in one process); the first four share ``script_node.py`` (rclpy up, one node, clean shutdown).
+  of messages), ``flood.py`` (a hostile reference client), ``commander.py`` (a second publisher of
+  a plant's command), ``tanks.py`` (several tanks composed in one process); the others share ``script_node.py`` (rclpy up, one node, clean shutdown).
 """
