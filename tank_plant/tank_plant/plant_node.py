@@ -5,11 +5,10 @@ Publishes, at every sample t_k = k*T_s, in this order: ``applied_inlet_flow``
 ``true_level``; applies the last command received on ``inlet_flow`` from its own
 namespace's controller (parameter ``command_sources``, see tank_plant.command_source).
 
-Clock modes (parameter ``clock_mode``, read-only):
+Clock modes (parameter ``clock_mode``, read-only; their rules in :mod:`tank_plant.clock`,
+which this node feeds with its timers, commands and start requests):
 
-* ``realtime``: wall time; samples on a wall timer, each its own instant of the wall
-  clock: sample k = round((now - start)/T_s), so a late timer delays one sample and
-  shifts none of the later ones (a sample the timer skipped is not published).
+* ``realtime``: wall time; samples on a wall timer, each its own instant of the wall clock.
 * ``accelerated``: publishes ``/clock`` in steps of ``clock_step`` at
   ``real_time_factor`` times wall speed; the other nodes run with use_sim_time.
 * ``lockstep``: publishes ``/clock`` and advances sim time as fast as the other
@@ -24,7 +23,6 @@ from __future__ import annotations
 
 import time
 
-from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
@@ -35,6 +33,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
+from tank_plant.clock import CLOCK_MODES, NS, Action, ClockServer
 from tank_plant.command_source import COMMAND_SOURCES, REFRESH_INTERVAL, CommandSources, Publisher
 from tank_plant.params import package_config, read_parameter_files
 from tank_plant.process import PlantProcess, ValveSettings
@@ -50,10 +49,6 @@ from tank_plant.table import Setting
 from tank_plant.ros.runner import run_node
 from tank_plant.simulator import DisturbanceProfile
 
-CLOCK_MODES = ("realtime", "accelerated", "lockstep")
-#: While waiting for a command in lockstep, /clock is published again this often
-#: (wall seconds): the clock subscriptions of rclpy are best-effort.
-CLOCK_REPEAT = 0.05
 #: Until it starts, the plant checks this often [wall s] whether it may start (autostart).
 #: Once running in lockstep, its watchdog fires only while a command is late: CLOCK_REPEAT
 #: s (or lockstep.step_timeout, if shorter) after the sample began and again every as long.
@@ -103,7 +98,9 @@ class PlantNode(Node):
         if values["initial_level"] > self.params.h_max:
             raise ValueError(f"parameter 'initial_level' must be <= tank.height ({self.params.h_max}), got {values['initial_level']}")
         self.mode = values["clock_mode"]
-        self.sample_period = Duration(seconds=self.params.T_s)
+        self.clock = ClockServer(self.mode, self.params.T_s, stop_time=values["stop_time"],
+                                 step_timeout=values["lockstep.step_timeout"], clock_step=values["clock_step"],
+                                 autostart=values["lockstep.autostart"])
         self._disturbance = (values["disturbance"], values["disturbance_start"])
         try:
             self._disturbance_profile = DisturbanceProfile.from_lists(values["disturbance_profile.times"],
@@ -113,8 +110,6 @@ class PlantNode(Node):
         valve = ValveSettings.from_mapping(values, source="plant parameters")
         self.process = PlantProcess(self.params, values["initial_level"], valve, disturbance=self._total_disturbance(),
                                     noise_std=values["noise_std"], seed=values["seed"])
-        self.stop_time = Time(seconds=values["stop_time"]) if values["stop_time"] > 0.0 else None
-        self.step_timeout = values["lockstep.step_timeout"]
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self.pub_level = self.create_publisher(Float64, Topics.LEVEL, DATA_QOS)
@@ -125,9 +120,6 @@ class PlantNode(Node):
         self.sub_command = SubscriptionWithSender(self, Float64, Topics.INLET_FLOW, DATA_QOS, self._on_command)
         self.sources = CommandSources(values["command_sources"], self.get_namespace(), self._command_publishers)
 
-        self.k = 0
-        self.sim_time = Time()  # of the current sample (sim-time modes), also in real time: k*T_s
-        self.finished = False
         self._last_warning = ""
         self._failsafe_logged = False
         steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -135,21 +127,17 @@ class PlantNode(Node):
         self.settle_timer.cancel()
         self.waiting_timer = self.create_timer(WAITING_CHECK_PERIOD, self._on_waiting_for_command, clock=steady)
         if self.mode == "realtime":
-            self._wall_start = time.monotonic()
-            self.create_timer(self.params.T_s, self._on_realtime_sample, clock=steady)
-            self._publish_sample()
+            self.create_timer(self.params.T_s, lambda: self._do(self.clock.on_realtime_timer(time.monotonic())),
+                              clock=steady)
+            self._do(self.clock.begin_realtime(time.monotonic()))
             self._on_waiting_for_command()  # it runs from now on: said at once, not after the first check
         else:  # sim time: paused until started (autostart or ~/start), so no sample is lost to start-up
-            self.running = False
-            self.waiting_since = 0.0
-            self.autostart = values["lockstep.autostart"]
             self.wait_for_subscribers = [n for n in values["lockstep.wait_for_subscribers"] if n]
             self.create_service(Trigger, "~/start", self._on_start)
             if self.mode == "accelerated":
-                self.clock_step = Duration(seconds=values["clock_step"])
-                self.create_timer(values["clock_step"] / values["real_time_factor"], self._on_accelerated_tick,
-                                  clock=steady)
-            self.watchdog = self.create_timer(WATCHDOG_PERIOD, self._on_lockstep_watchdog, clock=steady)
+                self.create_timer(values["clock_step"] / values["real_time_factor"],
+                                  lambda: self._do(self.clock.on_accelerated_timer()), clock=steady)
+            self.watchdog = self.create_timer(WATCHDOG_PERIOD, self._on_watchdog, clock=steady)
         self.get_logger().info(f"plant ready: clock_mode={self.mode}, h(0)={values['initial_level']} m, "
                                f"T_s={self.params.T_s} s")
 
@@ -174,8 +162,8 @@ class PlantNode(Node):
                     p.value if p.name == "failsafe_flow" else valve.failsafe_flow,
                 )
             elif p.name == "lockstep.step_timeout":
-                self.step_timeout = p.value
-                if self.mode == "lockstep" and self.running:
+                self.clock.step_timeout = p.value
+                if self.clock.lockstep and self.clock.running:
                     self._set_watchdog_period()
         return accepted()
 
@@ -185,22 +173,28 @@ class PlantNode(Node):
         return self._disturbance_profile.plus_step(d, start)
 
     # -- time ------------------------------------------------------------------------
-    @property
-    def t(self) -> float:
-        return self.sim_time.nanoseconds / 1e9
+    def _do(self, actions: list[Action]) -> None:
+        """What the clock server says, in its order."""
+        for action in actions:
+            if action is Action.CLOCK:
+                self.pub_clock.publish(ClockMsg(clock=self._stamp()))
+            elif action is Action.SAMPLE:
+                self._publish_sample()
+            elif action is Action.AWAIT:
+                self.watchdog.reset()
+            elif action is Action.LATE:
+                self.get_logger().warning(f"lockstep: no command within {self.clock.step_timeout} s at "
+                                          f"t = {self.clock.previous_t} s; going on without it",
+                                          throttle_duration_sec=1.0)
+            elif action is Action.FINISH:
+                self._finish()
 
-    def _sample_time(self, k: int) -> Time:
-        return Time(nanoseconds=k * self.sample_period.nanoseconds)
-
-    def _stamp(self) -> TimeMsg:
-        return self.sim_time.to_msg()
-
-    def _publish_clock(self) -> None:
-        self.pub_clock.publish(ClockMsg(clock=self._stamp()))
+    def _stamp(self):
+        return Time(nanoseconds=self.clock.sim_ns).to_msg()
 
     # -- the sample ------------------------------------------------------------------
     def _publish_sample(self) -> None:
-        sample = self.process.sample(self.t)
+        sample = self.process.sample(self.clock.t)
         self._log_valve_state()
         self.pub_applied.publish(Float64(data=sample.applied_flow))
         self.pub_level.publish(Float64(data=sample.measured_level))
@@ -213,7 +207,7 @@ class PlantNode(Node):
         message = "fail-safe flow: no command" if p.failsafe_active else (self._last_warning or "ok")
         status = diagnostic_status(
             f"{self.get_fully_qualified_name()}", "conical tank (simulated)", level, message,
-            {"clock_mode": self.mode, "sim_time_s": self.t, "sample": self.k, "level_m": p.tank.h,
+            {"clock_mode": self.mode, "sim_time_s": self.clock.t, "sample": self.clock.k, "level_m": p.tank.h,
              "inlet_flow_m3s": p.flow, "failsafe_active": p.failsafe_active,
              "commands_clamped": p.commands_clamped, "commands_ignored": p.commands_ignored,
              "commands_refused": self.sources.refused, "command_sources": self.sources.policy,
@@ -258,14 +252,10 @@ class PlantNode(Node):
         if reason:
             self._last_warning = reason
             self.get_logger().warning(reason, throttle_duration_sec=1.0)
-        if self.mode == "lockstep" and self.running:
-            self.command_received = True
-            self._lockstep_advance()
+        self._do(self.clock.on_command(time.monotonic()))
 
     def _command_time(self) -> float:
-        if self.mode == "realtime":
-            return max(time.monotonic() - self._wall_start, self.process.t)
-        return self.t
+        return max(self.clock.command_time(time.monotonic()), self.process.t)
 
     def _log_valve_state(self) -> None:
         """WARN when the fail-safe engages and when a command releases it."""
@@ -288,34 +278,12 @@ class PlantNode(Node):
         if p.commands_applied > 0:
             self.waiting_timer.cancel()  # nothing more to say
             return
-        running = self.mode == "realtime" or self.running
-        if running:
+        if self.clock.running:
             self.get_logger().warning(
                 f"waiting for the first command on {self.sub_command.topic_name} "
                 f"({self.sub_command.get_publisher_count()} publishers): valve at {p.flow} m^3/s, "
                 f"fail-safe flow {p.valve.failsafe_flow} m^3/s after {p.valve.command_timeout} s without one",
                 throttle_duration_sec=WAITING_LOG_PERIOD)
-
-    # -- realtime and accelerated ------------------------------------------------------
-    def _on_realtime_sample(self) -> None:
-        k = round((time.monotonic() - self._wall_start) / self.params.T_s)
-        if k <= self.k:
-            return
-        self.k = k
-        self.sim_time = self._sample_time(self.k)
-        if not self._check_stop():
-            self._publish_sample()
-
-    def _on_accelerated_tick(self) -> None:
-        if not self.running:
-            return
-        next_sample = self._sample_time(self.k + 1)
-        self.sim_time = min(self.sim_time + self.clock_step, next_sample)
-        self._publish_clock()
-        if self.sim_time == next_sample:
-            self.k += 1
-            if not self._check_stop():  # as in lockstep: no sample at the stop time
-                self._publish_sample()
 
     # -- start (accelerated and lockstep) ----------------------------------------------
     def _connected(self) -> bool:
@@ -357,66 +325,34 @@ class PlantNode(Node):
         return response
 
     def _start(self) -> bool:
-        if self.running or self.finished:
+        if self.clock.running or self.clock.finished:
             return False
-        self.running = True
-        self.get_logger().info(f"{self.mode}: started")
-        if self.mode == "lockstep":
+        if self.clock.lockstep:
             self._set_watchdog_period()
-            self._lockstep_begin_sample()
         else:
             self.watchdog.cancel()  # accelerated: the clock tick does the rest
-            self._publish_clock()
-            self._publish_sample()
+        self.get_logger().info(f"{self.mode}: started")
+        self._do(self.clock.start(time.monotonic()))
         return True
 
-    def _lockstep_begin_sample(self) -> None:
-        self._publish_clock()
-        self._publish_sample()
-        self.command_received = False
-        self.waiting_since = time.monotonic()
-        self._clock_sent = self.waiting_since
-        self.watchdog.reset()
-
     def _set_watchdog_period(self) -> None:
-        """Lockstep, running: the watchdog fires CLOCK_REPEAT s (or step_timeout, if shorter)
-        after a sample began, and again every as long while its command is awaited."""
-        self.watchdog.timer_period_ns = round(min(CLOCK_REPEAT, self.step_timeout) * 1e9)
+        self.watchdog.timer_period_ns = round(self.clock.watchdog_period * NS)
 
-    def _lockstep_advance(self) -> None:
-        """The sample's command is in (or timed out): integrate to the next sample."""
-        self.k += 1
-        self.sim_time = self._sample_time(self.k)
-        if self._check_stop():
-            return
-        self._lockstep_begin_sample()
+    def _finish(self) -> None:
+        """The stop time is reached: integrate to it, let every subscriber (the recorder) get
+        the last samples, and end the process's spin loop (exit status 0)."""
+        self.process.advance_to(self.clock.t)
+        self.get_logger().info(f"stop_time reached at t = {self.clock.t} s after {self.clock.k} samples")
+        for publisher in self._own_publishers():
+            publisher.wait_for_all_acked(Duration(seconds=2.0))
+        self.context.try_shutdown()
 
-    def _check_stop(self) -> bool:
-        if self.stop_time is not None and self.sim_time >= self.stop_time and not self.finished:
-            self.process.advance_to(self.t)
-            self.finished = True
-            self.running = False
-            self.get_logger().info(f"stop_time reached at t = {self.t} s after {self.k} samples")
-            for publisher in self._own_publishers():  # let every subscriber (the recorder) get the last samples
-                publisher.wait_for_all_acked(Duration(seconds=2.0))
-            self.context.try_shutdown()  # the node's process ends its spin loop, exit status 0
-        return self.finished
-
-    def _on_lockstep_watchdog(self) -> None:
-        if not self.running:
-            if self.autostart and not self.finished and self._connected():
+    def _on_watchdog(self) -> None:
+        if self.clock.may_start():
+            if self._connected():
                 self._start()
             return
-        if self.mode != "lockstep":
-            return
-        now = time.monotonic()
-        if now - self.waiting_since >= self.step_timeout:
-            self.get_logger().warning(f"lockstep: no command within {self.step_timeout} s at t = {self.t} s; "
-                                      "going on without it", throttle_duration_sec=1.0)
-            self._lockstep_advance()
-        elif now - self._clock_sent > CLOCK_REPEAT:
-            self._clock_sent = now
-            self._publish_clock()
+        self._do(self.clock.on_watchdog(time.monotonic()))
 
 
     def destroy_node(self) -> None:
