@@ -22,6 +22,7 @@ setup(
     entry_points={
         'console_scripts': [
             'plant = tank_plant.plant_node:main',
+            'opcua_bridge = tank_plant.opcua_bridge:main',
         ],
     },
 )

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import yaml
 
+from tank_bringup_scripts import opcua_plant
 from tank_bringup_scripts.cli import add_configuration_arguments, configuration_files, parse_configuration
 from tank_plant.modes import MODES
 from tank_plant.params import package_config
@@ -197,7 +198,7 @@ def run_parameters(args: argparse.Namespace, config, bag: Path | None) -> dict:
         for node in ("estimator", "controller"):  # their first messages reach the subscribers too
             nodes[f"/**/{node}"]["wait_for_subscribers"] = list(subscribers)  # a copy: no YAML alias
     if bag is not None:
-        waits = [t for node in NODE_TOPICS.values() for t in node]
+        waits = [t for node in NODE_TOPICS.values() for t in node if not (args.plant == "opcua" and t == "true_level")]
         if args.clock != "realtime":
             waits.append("/clock")
         nodes["/**/recorder"] = {"bag": str(bag), "wait_for": waits, "use_sim_time": sim_time}
@@ -246,12 +247,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--timeout", type=float, default=120.0, help="wall seconds allowed for start-up")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     add_configuration_arguments(parser)
+    opcua_plant.add_arguments(parser)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args, config = parse_configuration(parser, argv)
+    opcua_plant.check_arguments(parser, args)
     if args.csv and not args.bag:
         parser.error("--csv needs --bag (the samples are read back from the bag)")
     if args.bag and args.bag.exists():
@@ -290,7 +293,12 @@ def main(argv: list[str] | None = None) -> int:
         loop = ["--executor", LOCKSTEP_EXECUTOR] if args.clock == "lockstep" else []
         stack.start("estimator", "tank_estimator.estimator_node", common + params("estimator"), options=loop)
         stack.start("controller", "tank_mpc.controller_node", common + params("controller"), options=loop)
-        plant = stack.start("plant", "tank_plant.plant_node", common + params("plant"), options=loop)
+        if args.plant == "opcua":
+            plant = opcua_plant.start(stack, args, workdir, node_files["plant"][0], run_file,
+                                      run_parameters(args, config, args.bag)["/**/plant"]["ros__parameters"],
+                                      config.plant_files, common)
+        else:
+            plant = stack.start("plant", "tank_plant.plant_node", common + params("plant"), options=loop)
         monitor = Monitor(args.namespace, quiet=args.quiet)
 
         def check() -> None:
@@ -305,9 +313,10 @@ def main(argv: list[str] | None = None) -> int:
                            check, deadline, "the stack to connect")
         if args.clock != "realtime":
             monitor.start_plant(check, deadline)
-        monitor.progress(lambda: plant.process.poll() is not None, check, config.scenario.duration,
-                         every_sample=args.clock == "realtime")
-        if plant.process.returncode != 0:
+        monitor.progress(lambda: plant.process.poll() is not None or (
+            args.plant == "opcua" and opcua_plant.finished(monitor, config.scenario.duration)),
+            check, config.scenario.duration, every_sample=args.clock == "realtime")
+        if plant.process.poll() not in (0, None):
             raise RuntimeError(f"node 'plant' died (exit code {plant.process.returncode}):\n{plant.tail()}")
         print(f"run finished: {config.scenario.duration:.0f} s of plant time in {time.monotonic() - t_wall:.1f} s wall "
               f"({args.mode}, {args.clock})", flush=True)

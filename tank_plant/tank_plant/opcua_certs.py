@@ -72,13 +72,16 @@ def make_certificate(directory: Path, name: str, application_uri: str, server: b
 
 
 def load_certificates(locations: list[Path]) -> list[x509.Certificate]:
-    """The certificates (DER or PEM) of the files and directories ``locations``."""
+    """The certificates (DER or PEM) of the files and directories ``locations`` (in a directory,
+    the PEM files that hold no certificate, e.g. keys, are passed over)."""
     certificates = []
     for location in map(Path, locations):
         files = sorted(f for f in location.iterdir() if f.suffix.lower() in (".der", ".pem")) if location.is_dir() \
             else [location]
         for path in files:
             data = path.read_bytes()
+            if location.is_dir() and data.startswith(b"-----") and b"BEGIN CERTIFICATE" not in data:
+                continue  # a key beside the certificates
             certificates.append(x509.load_pem_x509_certificate(data) if data.startswith(b"-----")
                                 else x509.load_der_x509_certificate(data))
     return certificates

@@ -39,6 +39,7 @@ from tank_plant.opcua_certs import STAND_IN_URI, PinnedCertificates, load_certif
 from tank_plant.opcua_tags import LEVEL_FAULTS, NAMESPACE_URI, STAND_IN_TAGS
 from tank_plant.params import package_config, read_parameter_files, require
 from tank_plant.process import PlantProcess, ValveSettings
+from tank_plant.simulator import DisturbanceProfile
 
 DEFAULT_ENDPOINT = "opc.tcp://127.0.0.1:4840/tank"
 PASSWORD_VARIABLE = "TANK_OPCUA_PASSWORD"
@@ -80,14 +81,18 @@ class PasswordUserManager:
 
 
 def plant_from_files(files: list[str]) -> tuple[PlantProcess, dict]:
-    """The simulated tank of the plant's parameter files (tank.yaml, plant.yaml, then ``files``)."""
+    """The simulated tank of the plant's parameter files (tank.yaml, plant.yaml, then ``files``):
+    as the plant node's, its clock starting at the stand-in's start."""
     paths = [str(package_config("tank_plant", "tank.yaml")), str(package_config("tank_plant", "plant.yaml")), *files]
     values = read_parameter_files(paths)
     source = ", ".join(paths)
     params = TankParameters.from_mapping(values, source=source)
     valve = ValveSettings.from_mapping(values, source=source)
     h0 = require(values, "initial_level", float, source)
-    process = PlantProcess(params, h0, valve, disturbance=require(values, "disturbance", float, source),
+    disturbance = DisturbanceProfile.from_lists(values["disturbance_profile.times"],
+                                                values["disturbance_profile.values"]).plus_step(
+        require(values, "disturbance", float, source), require(values, "disturbance_start", float, source))
+    process = PlantProcess(params, h0, valve, disturbance=disturbance,
                            noise_std=require(values, "noise_std", float, source),
                            seed=require(values, "seed", int, source))
     return process, values
