@@ -21,7 +21,7 @@ from tank_plant.modes import MODES
 from tank_plant.params import package_config, read_parameter_files
 from tank_plant.simulator import DisturbanceProfile, IntegratorSettings, TankSimulator
 
-LIBRARY = ('paper', 'bottom', 'mismatch', 'noise', 'disturbance')
+LIBRARY = ('paper', 'bottom', 'mismatch', 'noise', 'disturbance', 'identification')
 MISMATCH_FILE = str(package_config('tank_bringup_scripts', 'plant_mismatch.yaml'))
 PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
 OFFSET_TOLERANCE = 1e-3  # [m] at the end of each plateau
@@ -64,7 +64,7 @@ def plateau_ends(config):
 
 # -- the library ---------------------------------------------------------------------------
 
-def test_the_library_has_the_five_scenarios_paper_first():
+def test_the_library_has_its_six_scenarios_paper_first():
     assert scenario_names()[0] == 'paper'
     assert set(scenario_names()) == set(LIBRARY)
 
