@@ -22,8 +22,6 @@ from tank_plant.opcua_certs import BRIDGE_URI, STAND_IN_URI, make_certificate
 from tank_plant.params import read_parameter_files
 
 PLANTS = ("sim", "opcua")
-#: Wall seconds allowed for the stand-in to serve (it builds the simulator's integrator first).
-STAND_IN_START = 60.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -45,7 +43,8 @@ def check_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -
         parser.error(f"--opcua-config {args.opcua_config} is not a file")
 
 
-def _free_port() -> int:
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on now."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
@@ -67,7 +66,7 @@ def stand_in(workdir: Path, plant_values: dict, plant_files: list[str]) -> tuple
     password = _write_secret(keys / "password", secrets.token_urlsafe(18))
     plant_file = workdir / "stand_in_plant.yaml"
     plant_file.write_text(yaml.safe_dump({"/**": {"ros__parameters": plant_values}}))
-    endpoint = f"opc.tcp://127.0.0.1:{_free_port()}/tank"
+    endpoint = f"opc.tcp://127.0.0.1:{free_port()}/tank"
     argv = [sys.executable, "-m", "tank_plant.opcua_server", "--endpoint", endpoint,
             "--certificate", str(server.certificate), "--private-key", str(server.private_key),
             "--trust", str(bridge.certificate), "--password-file", str(password),

@@ -21,7 +21,6 @@ sets its valve to its fail-safe flow ``command_timeout`` after the last write; `
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 
 from asyncua import ua
@@ -31,6 +30,7 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 from std_msgs.msg import Float64
 
 from tank_plant.estimate import finite_float
+from tank_plant.opcua_certs import read_password
 from tank_plant.opcua_link import STOPPED, LinkSettings, PlcLink, SecuritySettings
 from tank_plant.opcua_tags import REJECTIONS, Backoff, Reading, Scaling, check_reading
 from tank_plant.params import package_config, read_parameter_files
@@ -72,19 +72,6 @@ BRIDGE_SPECS = [
     Setting("max_age", "a reading older than this [s] is stale; 0: not checked", minimum=0.0, read_only=True),
     Setting("autostart", "configure and activate at start", read_only=True),
 ]
-
-
-def read_password(password_file: str, variable: str) -> str:
-    """The password from ``password_file``'s first line, else the environment ``variable``."""
-    if password_file:
-        lines = Path(password_file).read_text().splitlines()
-        password = lines[0] if lines else ""
-        where = f"password file {password_file}"
-    else:
-        password, where = os.environ.get(variable, ""), f"environment variable {variable}"
-    if not password:
-        raise ValueError(f"no password: {where} is empty or unset")
-    return password
 
 
 class OpcUaBridge(LifecycleNode):

@@ -71,6 +71,23 @@ def make_certificate(directory: Path, name: str, application_uri: str, server: b
     return pair
 
 
+#: The environment variable of the OPC UA password when no password file is given.
+PASSWORD_VARIABLE = "TANK_OPCUA_PASSWORD"
+
+
+def read_password(password_file: str | os.PathLike[str] | None, variable: str = PASSWORD_VARIABLE) -> str:
+    """The password: the first line of ``password_file``, else the environment ``variable``
+    (never a command-line argument, which any user of the machine can read in ps)."""
+    if password_file:
+        lines = Path(password_file).read_text().splitlines()
+        password, where = (lines[0] if lines else ""), f"password file {password_file}"
+    else:
+        password, where = os.environ.get(variable, ""), f"environment variable {variable}"
+    if not password:
+        raise ValueError(f"no password: {where} is empty or unset")
+    return password
+
+
 def load_certificates(locations: list[Path]) -> list[x509.Certificate]:
     """The certificates (DER or PEM) of the files and directories ``locations`` (in a directory,
     the PEM files that hold no certificate, e.g. keys, are passed over)."""

@@ -15,7 +15,8 @@ the only identity accepted is the user name with its password (no anonymous sess
 
 For the fault tests the stand-in has two tags of its own: Simulation.LocalMode (true: the
 setpoint is not writable, as a PLC switched to local operation refuses remote writes) and
-Simulation.LevelFault (BadSensorFailure, nan or out_of_range: the level tag shows that fault).
+Simulation.LevelFault (BadSensorFailure, nan, out_of_range: the level tag shows that fault;
+frozen: the level tag is no longer updated).
 It prints ``stand-in ready: ENDPOINT`` once it serves.
 """
 from __future__ import annotations
@@ -25,7 +26,6 @@ import asyncio
 import datetime
 import logging
 import math
-import os
 import signal
 import sys
 import time
@@ -35,32 +35,19 @@ from asyncua import Server, ua
 from asyncua.crypto.permission_rules import User, UserRole
 
 from tank_plant.model import TankParameters
-from tank_plant.opcua_certs import STAND_IN_URI, PinnedCertificates, load_certificates
+from tank_plant.opcua_certs import PASSWORD_VARIABLE, STAND_IN_URI, PinnedCertificates, load_certificates, read_password
 from tank_plant.opcua_tags import LEVEL_FAULTS, NAMESPACE_URI, STAND_IN_TAGS
 from tank_plant.params import package_config, read_parameter_files, require
 from tank_plant.process import PlantProcess, ValveSettings
 from tank_plant.simulator import DisturbanceProfile
 
 DEFAULT_ENDPOINT = "opc.tcp://127.0.0.1:4840/tank"
-PASSWORD_VARIABLE = "TANK_OPCUA_PASSWORD"
 #: Wall seconds between two updates of the level tag (a PLC's scan cycle).
 SCAN_PERIOD = 0.05
 #: The level reported by the out_of_range fault [m] (below any tank's range).
 OUT_OF_RANGE_LEVEL = -1.0
 READ_WRITE = ua.AccessLevel.CurrentRead.mask | ua.AccessLevel.CurrentWrite.mask
 READ_ONLY = ua.AccessLevel.CurrentRead.mask
-
-
-def read_password(password_file: Path | None, variable: str = PASSWORD_VARIABLE) -> str:
-    """The password from ``password_file`` (its first line) or else the environment ``variable``."""
-    if password_file is not None:
-        lines = Path(password_file).read_text().splitlines()
-        password = lines[0] if lines else ""
-    else:
-        password = os.environ.get(variable, "")
-    if not password:
-        raise ValueError(f"no password: give a non-empty --password-file or set {variable}")
-    return password
 
 
 class PasswordUserManager:
@@ -101,8 +88,10 @@ def plant_from_files(files: list[str]) -> tuple[PlantProcess, dict]:
 class StandIn:
     """The tags and the scan loop around one :class:`PlantProcess`."""
 
-    def __init__(self, server: Server, process: PlantProcess, scan_period: float = SCAN_PERIOD) -> None:
+    def __init__(self, server: Server, process: PlantProcess, scan_period: float = SCAN_PERIOD,
+                 write_log=None) -> None:
         self.server, self.process, self.scan_period = server, process, scan_period
+        self.write_log = write_log  # a text file: "wall time [s] value" per setpoint write
         self._start = time.monotonic()
         self.nodes: dict = {}
         self.writes = 0
@@ -136,6 +125,9 @@ class StandIn:
         node_data.attributes[attr].value = datavalue
         value = datavalue.Value.Value if datavalue.Value is not None else None
         self.writes += 1
+        if self.write_log is not None:
+            self.write_log.write(f"{time.time():.6f} {value!r}\n")
+            self.write_log.flush()
         reason = self.process.command(value if isinstance(value, float) else math.nan, self.now())
         if reason:
             logging.getLogger("stand-in").warning(reason)
@@ -154,10 +146,13 @@ class StandIn:
             logging.getLogger("stand-in").warning("watchdog: no setpoint write for %s s, valve to the fail-safe "
                                                   "flow %s m^3/s", p.valve.command_timeout, p.valve.failsafe_flow)
         fault = (await self.nodes["level_fault"].read_value()) or ""
+        if fault not in LEVEL_FAULTS:
+            logging.getLogger("stand-in").warning("unknown level fault %r (one of %s): none", fault, LEVEL_FAULTS)
+            fault = ""
         level = p.tank.measure()
         if fault == "BadSensorFailure":
             await self._set("level", None, ua.VariantType.Null, ua.StatusCodes.BadSensorFailure)
-        else:
+        elif fault != "frozen":
             await self._set("level", math.nan if fault == "nan" else OUT_OF_RANGE_LEVEL if fault == "out_of_range"
                             else level, ua.VariantType.Double)
         await self._set("applied_flow", p.flow, ua.VariantType.Double)
@@ -195,7 +190,8 @@ async def serve(args: argparse.Namespace, password: str) -> int:
     await server.load_certificate(str(args.certificate))
     await server.load_private_key(str(args.private_key))
     server.set_certificate_validator(PinnedCertificates(load_certificates(args.trust)))
-    stand_in = StandIn(server, process, args.scan_period)
+    write_log = open(args.write_log, "w") if args.write_log else None
+    stand_in = StandIn(server, process, args.scan_period, write_log)
     await stand_in.build()
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -218,6 +214,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--password-file", type=Path, help=f"the password (first line); default: ${PASSWORD_VARIABLE}")
     parser.add_argument("--params-file", action="append", default=[], help="plant parameter file (tank.*, "
                         "initial_level, noise_std, command_timeout, failsafe_flow ...); may be repeated")
+    parser.add_argument("--write-log", type=Path, help="append 'wall time value' of each setpoint write (benchmark)")
     parser.add_argument("--scan-period", type=float, default=SCAN_PERIOD, help="wall seconds between level updates")
     return parser
 

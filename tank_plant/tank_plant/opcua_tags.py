@@ -24,9 +24,11 @@ STAND_IN_TAGS = {
     "heartbeat": "Tank.Heartbeat",            # UInt32, written by the bridge every sample
     "failsafe": "Tank.FailsafeActive",        # Boolean, read-only
     "local_mode": "Simulation.LocalMode",      # Boolean: True -> the setpoint is not writable
-    "level_fault": "Simulation.LevelFault",    # String: "" | "BadSensorFailure" | "nan" | "out_of_range"
+    "level_fault": "Simulation.LevelFault",    # String, one of LEVEL_FAULTS
 }
-LEVEL_FAULTS = ("", "BadSensorFailure", "nan", "out_of_range")
+#: The stand-in's level faults: none, a bad status, NaN, a value out of range, a level no
+#: longer updated (its source timestamp ages, as when a PLC's scan stops).
+LEVEL_FAULTS = ("", "BadSensorFailure", "nan", "out_of_range", "frozen")
 
 #: Reasons a reading is not published (the counters of the bridge's diagnostics).
 BAD_STATUS, NOT_FINITE, OUT_OF_RANGE, STALE = "bad_status", "not_finite", "out_of_range", "stale"
