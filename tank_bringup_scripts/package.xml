@@ -33,6 +33,8 @@
   <exec_depend>rosbags</exec_depend>
   <exec_depend>mcap</exec_depend>
   <exec_depend>mcap-ros2-support</exec_depend>
+  <!-- The identification (identification.py) builds its least squares with CasADi. -->
+  <exec_depend>casadi-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

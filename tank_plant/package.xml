@@ -15,6 +15,7 @@
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>std_srvs</exec_depend>
+  <exec_depend>lifecycle_msgs</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
@@ -25,6 +26,10 @@
        environment active, rosdep finds casadi there and installs nothing.
        The model is written once for floats and CasADi symbols. -->
   <exec_depend>casadi-pip</exec_depend>
+  <!-- The OPC UA bridge and the PLC stand-in (asyncua; certificates with cryptography, a newer
+       one than Ubuntu's python3-cryptography): from PyPI, skipped by rosdep. -->
+  <exec_depend>asyncua</exec_depend>
+  <exec_depend>cryptography</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

@@ -22,7 +22,7 @@ pytestmark = pytest.mark.ros
 
 #: Every executable of the four packages (their setup.py console_scripts), as ``ros2 pkg executables`` lists them.
 EXECUTABLES = {
-    "tank_plant": {"plant"},
+    "tank_plant": {"plant", "opcua_bridge"},
     "tank_estimator": {"estimator"},
     "tank_mpc": {"controller"},
     "tank_bringup_scripts": {"simulate", "run", "report", "compare", "reference_publisher", "recorder", "fleet"},
