@@ -246,6 +246,9 @@ def run(results: dict) -> None:
         domain = DOMAIN_BASE + len(modes)
         ros["realtime"] = realtime_loop(domain, work)
         ros["fleet"] = fleet(domain + 1, work)
+        from bench.opcua_bench import opcua_loop
+
+        ros["opcua"] = opcua_loop(domain + 2, work)
     results["ros"] = ros
 
 
@@ -289,6 +292,10 @@ def targets(ros: dict) -> list[dict]:
                         f"(issue 11: {FLEET_RSS_TANKS} tanks in {FLEET_RSS_TARGET_MB / 1e3:g} GB)",
                         fl["rss_per_tank_mb"], "<=", FLEET_RSS_TARGET_MB / FLEET_RSS_TANKS, "MB",
                         "fleet.rss_per_tank_mb"))
+    if "opcua" in ros:
+        from bench.opcua_bench import target
+
+        out += target(ros["opcua"])
     return out
 
 

@@ -63,3 +63,16 @@ def test_attach_targets_only_evaluates_what_the_run_measured():
     assert {t.name for t in targets()} >= {"nmpc_max[random_cold]", "ltv_vs_lmpc[closed_loop]",
                                           "mhe_rmse[bottom_noise]"}
     assert all(math.isfinite(t.threshold) for t in targets())
+
+
+def test_opcua_loop_targets_fail_on_a_missed_flow_or_a_slow_p99():
+    from bench.opcua_bench import OPCUA_P99_TARGET, target
+
+    def outcome(missed, p99):
+        run = {"duration_s": 600.0, "missed_flows": missed, "latency_s": {"p99": p99}}
+        return {t["name"]: t["pass"] for t in target(run)}
+
+    assert outcome(0, 0.5 * OPCUA_P99_TARGET) == {"opcua_missed": True, "opcua_latency_p99": True}
+    assert outcome(1, 0.5 * OPCUA_P99_TARGET)["opcua_missed"] is False
+    assert outcome(0, 1.5 * OPCUA_P99_TARGET)["opcua_latency_p99"] is False
+    assert outcome(0, None)["opcua_latency_p99"] is False  # no latency measured: no pass

@@ -141,3 +141,19 @@ def test_bad_records_are_refused_with_the_reason():
         Record(t, np.r_[np.ones(19), math.nan], np.ones(20))
     with pytest.raises(ValueError, match="at least 10"):
         Record(t[:5], np.ones(5), np.ones(5))
+
+
+def test_several_records_the_last_validates(experiment, tmp_path, capsys):
+    config, loop, path = experiment
+    rows = path.read_text().splitlines()
+    first, second = tmp_path / "first.csv", tmp_path / "second.csv"
+    first.write_text("\n".join(rows[:401]) + "\n")  # header and 400 samples
+    second.write_text("\n".join([rows[0], *rows[401:]]) + "\n")  # the other 200, with their own start
+    out = tmp_path / "tank_identified.yaml"
+    assert identify_main([str(first), str(second), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "on 400 samples" in printed and "on 200 samples not fitted" in printed
+    validation = float(printed.split("validation RMS ")[1].split()[0]) * 1e-3
+    assert 0.8 * NOISE < validation < 1.5 * NOISE  # the model predicts data it did not see to the noise
+    tank, _ = _identified(out)
+    assert abs(tank["valve_coefficient"] - config.plant_params.k_v) <= 0.005 * config.plant_params.k_v
