@@ -35,6 +35,7 @@ from tank_plant.opcua_link import STOPPED, LinkSettings, PlcLink, SecuritySettin
 from tank_plant.opcua_tags import REJECTIONS, Backoff, Reading, Scaling, check_reading
 from tank_plant.params import package_config, read_parameter_files
 from tank_plant.ros.diagnostics import STATUS_PERIOD, diagnostic_array, diagnostic_status
+from tank_plant.ros.lifecycle import refuse_invalid_transitions
 from tank_plant.ros.names import DATA_QOS, DEFAULT_NAMESPACE, Topics
 from tank_plant.ros.parameters import declare_parameters, declare_tank_parameters
 from tank_plant.ros.runner import run_node
@@ -79,6 +80,7 @@ class OpcUaBridge(LifecycleNode):
 
     def __init__(self, **kwargs) -> None:
         super().__init__("plant", namespace=kwargs.pop("namespace", DEFAULT_NAMESPACE), **kwargs)
+        refuse_invalid_transitions(self)
         self.params = declare_tank_parameters(self)
         defaults = read_parameter_files([package_config("tank_plant", "opcua_bridge.yaml")])
         self.values = declare_parameters(self, BRIDGE_SPECS, defaults)
