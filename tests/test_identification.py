@@ -141,6 +141,8 @@ def test_bad_records_are_refused_with_the_reason():
         Record(t, np.r_[np.ones(19), math.nan], np.ones(20))
     with pytest.raises(ValueError, match="at least 10"):
         Record(t[:5], np.ones(5), np.ones(5))
+    with pytest.raises(ValueError, match="leaves 16 to fit and 4 to validate"):
+        Record(t, np.ones(20), np.ones(20)).split(0.2)
 
 
 def test_several_records_the_last_validates(experiment, tmp_path, capsys):

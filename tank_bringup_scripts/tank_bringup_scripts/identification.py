@@ -72,6 +72,9 @@ class Record:
     def split(self, holdout: float) -> tuple["Record", "Record"]:
         """The first (1 - holdout) of the samples to fit, the rest to validate."""
         n = int(round(len(self.t) * (1.0 - holdout)))
+        if min(n, len(self.t) - n) < 10:
+            raise ValueError(f"holdout {holdout} of {len(self.t)} samples leaves {n} to fit and {len(self.t) - n} to "
+                             "validate: 10 each at least")
         return Record(self.t[:n], self.level[:n], self.flow[:n]), Record(self.t[n:], self.level[n:], self.flow[n:])
 
 
