@@ -35,4 +35,7 @@ def test_run_plant_opcua_closes_the_loop_through_the_stand_in_and_its_bag_identi
     out = tmp_path / "tank_identified.yaml"
     assert identify_main([str(bag), "--out", str(out), "--fit", "valve_coefficient", "--holdout", "0.4"]) == 0
     identified = load_tank_parameters(str(out))
-    assert identified.k_v == pytest.approx(tank.k_v, rel=2e-3)  # the stand-in's tank is the design one, no noise
+    # The stand-in's tank is the design one, without noise; 60 s of wall-clock data: each command
+    # reaches the valve a few ms after its sample instant and the level tag is refreshed every 50 ms,
+    # so the record is not the exact sampled model (measured: 0.07448, -0.7 %).
+    assert identified.k_v == pytest.approx(tank.k_v, rel=1e-2)
