@@ -252,6 +252,9 @@ def run(results: dict) -> None:
         ros["realtime"] = realtime_loop(domain, work)
         ros["fleet"] = fleet(domain + 1, work)
         ros["fleet_cost"] = fleet_cost(domain + 2, work)
+        from bench.opcua_bench import opcua_loop
+
+        ros["opcua"] = opcua_loop(domain + 3, work)
     from bench import live_bench  # it builds on this module's observer and helpers
 
     ros["live"] = live_bench.run()
@@ -301,6 +304,10 @@ def targets(ros: dict) -> list[dict]:
     out.append(_outcome(f"fleet_cpu_per_tank_sample[{fl['tanks']}]", f"CPU per tank-sample, {fl['tanks']} tanks "
                         "(issue 22: 1 000 tanks on 2 cores)", fl["cpu_per_tank_sample_ms"], "<=", FLEET_CPU_TARGET_MS,
                         "ms", "fleet.cpu_per_tank_sample_ms", primary=False))
+    if "opcua" in ros:
+        from bench.opcua_bench import target
+
+        out += target(ros["opcua"])
     return out
 
 

@@ -34,6 +34,8 @@
   <exec_depend>rosbags</exec_depend>
   <exec_depend>mcap</exec_depend>
   <exec_depend>mcap-ros2-support</exec_depend>
+  <!-- The identification (identification.py) builds its least squares with CasADi. -->
+  <exec_depend>casadi-pip</exec_depend>
   <!-- The campaigns (tank_bringup_scripts.campaign): the Dask engine, Parquet, the progress bar. -->
   <exec_depend>dask</exec_depend>
   <exec_depend>distributed</exec_depend>

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import yaml
 
+from tank_bringup_scripts import opcua_plant
 from tank_bringup_scripts.cli import add_configuration_arguments, configuration_files, parse_configuration
 from tank_bringup_scripts.discovery import discovery_environment
 from tank_bringup_scripts.live_options import add_live_arguments, start_live
@@ -207,7 +208,7 @@ def run_parameters(args: argparse.Namespace, config, bag: Path | None) -> dict:
         for node in ("estimator", "controller"):  # their first messages reach the subscribers too
             nodes[f"/**/{node}"]["wait_for_subscribers"] = list(subscribers)  # a copy: no YAML alias
     if bag is not None:
-        waits = [t for node in NODE_TOPICS.values() for t in node]
+        waits = [t for node in NODE_TOPICS.values() for t in node if not (args.plant == "opcua" and t == "true_level")]
         if args.clock != "realtime":
             waits.append("/clock")
         nodes["/**/recorder"] = {"bag": str(bag), "wait_for": waits, "use_sim_time": sim_time}
@@ -267,12 +268,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     add_live_arguments(parser)
     add_configuration_arguments(parser)
+    opcua_plant.add_arguments(parser)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args, config = parse_configuration(parser, argv)
+    opcua_plant.check_arguments(parser, args)
     if args.csv and not args.bag:
         parser.error("--csv needs --bag (the samples are read back from the bag)")
     if args.bag and args.bag.exists():
@@ -313,7 +316,12 @@ def main(argv: list[str] | None = None) -> int:
         stack.start("estimator", "tank_estimator.estimator_node", common + params("estimator"), options=loop)
         stack.start("controller", "tank_mpc.controller_node", common + params("controller"), options=loop)
         live = start_live(stack, args, [args.namespace], common + params("live")) if args.live else None
-        plant = stack.start("plant", "tank_plant.plant_node", common + params("plant"), options=loop)
+        if args.plant == "opcua":
+            plant = opcua_plant.start(stack, args, workdir, node_files["plant"][0], run_file,
+                                      run_parameters(args, config, args.bag)["/**/plant"]["ros__parameters"],
+                                      config.plant_files, common)
+        else:
+            plant = stack.start("plant", "tank_plant.plant_node", common + params("plant"), options=loop)
         monitor = Monitor(args.namespace, quiet=args.quiet)
 
         def check() -> None:
@@ -329,9 +337,10 @@ def main(argv: list[str] | None = None) -> int:
                            check, deadline, "the stack to connect")
         if args.clock != "realtime":
             monitor.start_plant(check, deadline)
-        monitor.progress(lambda: plant.process.poll() is not None, check, config.scenario.duration,
-                         every_sample=args.clock == "realtime")
-        if plant.process.returncode != 0:
+        monitor.progress(lambda: plant.process.poll() is not None or (
+            args.plant == "opcua" and opcua_plant.finished(monitor, config.scenario.duration)),
+            check, config.scenario.duration, every_sample=args.clock == "realtime")
+        if plant.process.poll() not in (0, None):
             raise RuntimeError(f"node 'plant' died (exit code {plant.process.returncode}):\n{plant.tail()}")
         print(f"run finished: {config.scenario.duration:.0f} s of plant time in {time.monotonic() - t_wall:.1f} s wall "
               f"({args.mode}, {args.clock})", flush=True)
