@@ -16,8 +16,9 @@ import psutil
 
 from bench.ros_bench import (
     DOMAIN_BASE, FLEET_RSS_TANKS, LATENCY_SAMPLE_TIME, NODE_MODULES, Observer, _distribution, _env, _params_file,
-    _start, _stop, loop_latencies,
+    _start, _stop,
 )
+from tank_bringup_scripts.latency import judge_latencies
 
 #: Wall seconds of each latency window (without, then with the server and its clients).
 WINDOW = 40.0
@@ -107,8 +108,9 @@ def latency_with_and_without(work: Path) -> dict:
             observer.spin_for(LATENCY_SAMPLE_TIME)
             published = observer.published["/tank"]
             levels = [t for t in published["level"] if t <= end]
-            latencies, missed = loop_latencies(levels, published["inlet_flow"], LATENCY_SAMPLE_TIME / 2)
-            windows[label] = {"samples": len(levels), "missed": missed, "latency_s": _distribution(latencies)}
+            deadline = LATENCY_SAMPLE_TIME / 2
+            latencies, missed = judge_latencies(levels, published["inlet_flow"], deadline, deadline)
+            windows[label] = {"samples": len(levels), "missed": len(missed), "latency_s": _distribution(latencies)}
         windows["client_messages"] = list(clients.counts)
     finally:
         if clients is not None:

@@ -16,7 +16,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.ros_bench import NODE_MODULES, Observer, _distribution, _env, _start, _stop, loop_latencies
+from bench.ros_bench import NODE_MODULES, Observer, _distribution, _env, _start, _stop
+from tank_bringup_scripts.latency import judge_latencies
 from tank_plant.model import load_tank_parameters
 from tank_plant.opcua_certs import BRIDGE_URI, STAND_IN_URI, make_certificate
 
@@ -61,7 +62,8 @@ def opcua_loop(domain: int, work: Path, duration: float = OPCUA_DURATION) -> dic
         observer.close()
     levels = [t for t in observer.published["/tank"]["level"] if t <= window_end]
     written = [float(line.split()[0]) for line in writes.read_text().splitlines() if float(line.split()[0]) >= t_start]
-    latencies, missed = loop_latencies(levels, written, T_s / 2)
+    latencies, late = judge_latencies(levels, written, T_s / 2, T_s / 2)
+    missed = len(late)
     expected = int((window_end - t_start) / T_s)
     return {"sample_time_s": T_s, "duration_s": window_end - t_start, "samples": len(levels),
             "samples_expected": expected, "missed_flows": missed, "latency_s": _distribution(latencies),
