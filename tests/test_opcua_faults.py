@@ -248,16 +248,21 @@ def test_connection_lost_mid_run_and_back_no_stale_level_loop_back_within_two_sa
     t_first = after[0].wall
     normal = next(s for s in controller(t_cont) if s["message"] == "optimal")
     assert normal["wall"] - t_first <= 2 * T_s + 0.5, (normal["wall"] - t_first)
-    # the first commands after the reconnection: within the rate limit of the applied flow (the
-    # PLC's fail-safe 0 after its command_timeout of 6 s without a write) and of each other
+    # the first commands after the reconnection: within the rate limit of the applied flow and of
+    # each other. The applied flow is the PLC's fail-safe 0 (its watchdog fired first after SIGCONT)
+    # or the last command before the stop (the bridge's write queued in the socket came first: a
+    # frozen stand-in is no network cut, and either order happens)
     applied = [m.msg.data for m in rig.probe.received("/tank/applied_inlet_flow", t_cont)]
     flows = [m.msg.data for m in rig.probe.received("/tank/inlet_flow", t_first)]
-    assert applied[0] == 0.0, applied[:3]
+    commanded = [m.msg.data for m in rig.probe.received("/tank/inlet_flow") if m.wall < t_stop]
+    assert applied[0] in (0.0, commanded[-1]), (applied[:3], commanded[-3:])
     steps = [abs(b - a) for a, b in zip([applied[0], *flows], flows)]
     assert max(steps[:4]) <= rate + 1e-9, (applied[:4], flows[:4])
     # the levels after it are the tank's now, not the frozen tag of before the stop
     levels = [m.msg.data for m in rig.probe.received("/tank/level", t_cont)]
     before = rig.probe.received("/tank/level")
     last_before = [m.msg.data for m in before if m.wall < t_stop][-1]
-    # the valve was shut for the last 4 s of the outage: 5 cm/s out of the tank at 0.4 m
-    assert levels[0] < last_before - 0.05, (last_before, levels[:3])
+    if applied[0] == 0.0:  # the valve was shut for the last 4 s of the outage: 5 cm/s out of the tank at 0.4 m
+        assert levels[0] < last_before - 0.05, (last_before, levels[:3])
+    else:  # the tank kept its inflow: the level moved on from where it was, not frozen
+        assert levels[0] != last_before, (last_before, levels[:3])

@@ -25,7 +25,8 @@ EXECUTABLES = {
     "tank_plant": {"plant", "opcua_bridge"},
     "tank_estimator": {"estimator"},
     "tank_mpc": {"controller", "build_solvers"},
-    "tank_bringup_scripts": {"simulate", "run", "report", "compare", "reference_publisher", "recorder", "fleet"},
+    "tank_bringup_scripts": {"simulate", "run", "report", "compare", "reference_publisher", "recorder", "fleet",
+                             "campaign", "live"},
 }
 
 #: ``ros2 pkg executables`` (ros2pkg.api.get_executable_paths), ``ros2 pkg prefix`` and the module
