@@ -21,6 +21,7 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-psutil</exec_depend>
+  <exec_depend>python3-cryptography</exec_depend>
   <exec_depend>tank_plant</exec_depend>
   <exec_depend>tank_estimator</exec_depend>
   <exec_depend>tank_mpc</exec_depend>

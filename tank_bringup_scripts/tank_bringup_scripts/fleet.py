@@ -50,6 +50,7 @@ from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 
+from tank_bringup_scripts import secure_links, tunnel
 from tank_bringup_scripts.run import DEFAULT_DOMAIN_ID, Stack, stack_environment
 from tank_plant.modes import MODES
 from tank_plant.ros.delivery import WithMessageInfo
@@ -309,7 +310,7 @@ class Fleet:
 
     def __init__(self, args: argparse.Namespace, tanks: int, env: dict[str, str], logdir: Path) -> None:
         self.args, self.tanks = args, tanks
-        self.stack = Stack(logdir, env)
+        self.stack = Stack(logdir, env, getattr(args, "child_env", None))
         processes = args.processes or default_processes(tanks)
         self.ranges = partition(tanks, processes) if args.nodes else []
 
@@ -452,6 +453,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="wall seconds allowed until every tank has published a flow")
     parser.add_argument("--log-level", default="warn", help="ROS log level of the children's nodes")
     parser.add_argument("--worker", help=argparse.SUPPRESS)  # FIRST-LAST: run as one child of a fleet
+    secure_links.add_arguments(parser)
     return parser
 
 
@@ -463,8 +465,11 @@ def main(argv: list[str] | None = None) -> int:
     if (args.processes is not None and args.processes < 1) or args.duration <= 0.0 or args.warmup < 0.0:
         parser.error("--processes must be >= 1, --duration > 0 and --warmup >= 0")
     env = stack_environment(args.domain_id, not args.network_discovery)
-    os.environ.update(env)  # the watcher joins the same domain
     logdir = Path(tempfile.mkdtemp(prefix="tank_fleet_"))
+    links = tunnel.start_from_arguments(parser, args, env, logdir)  # --keys: this host's TLS links
+    env = env if links is None else links.enter(env)
+    args.child_env = None if links is None else links.environment
+    os.environ.update(env)  # the watcher joins the same domain
     stop = {"signal": None}
 
     def on_signal(signum, _frame):
@@ -486,6 +491,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"fleet failed: {exc}", file=sys.stderr, flush=True)
         code = 1
     finally:
+        if links is not None:
+            links.close()
         for s, handler in previous.items():
             signal.signal(s, handler)
     print(f"node logs: {logdir}", file=sys.stderr, flush=True)

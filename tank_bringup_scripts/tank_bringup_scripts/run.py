@@ -28,6 +28,7 @@ from pathlib import Path
 
 import yaml
 
+from tank_bringup_scripts import secure_links, tunnel
 from tank_bringup_scripts.cli import add_configuration_arguments, configuration_files, parse_configuration
 from tank_plant.modes import MODES
 from tank_plant.params import package_config
@@ -93,8 +94,10 @@ class Child:
 class Stack:
     """The child processes of one run."""
 
-    def __init__(self, logdir: Path, env: dict[str, str]) -> None:
-        self.logdir, self.env = logdir, env
+    def __init__(self, logdir: Path, env: dict[str, str],
+                 child_env: Callable[[int], dict[str, str]] | None = None) -> None:
+        # child_env(n): the environment of the n-th child (1, 2, ...), else ``env`` for all
+        self.logdir, self.env, self.child_env = logdir, env, child_env
         self.children: list[Child] = []
 
     def start(self, name: str, module: str, ros_args: list[str], watch_stdout: bool = False,
@@ -106,8 +109,9 @@ class Stack:
         """``argv`` as child ``name``: output to logdir/<name>.log, stdout lines also kept with ``watch_stdout``."""
         log = self.logdir / f"{name}.log"
         handle = open(log, "w")
+        env = self.env if self.child_env is None else self.child_env(len(self.children) + 1)
         process = subprocess.Popen(
-            argv, stdout=subprocess.PIPE if watch_stdout else handle, stderr=handle, env=self.env,
+            argv, stdout=subprocess.PIPE if watch_stdout else handle, stderr=handle, env=env,
             start_new_session=True, preexec_fn=_die_with_parent, text=True,
         )
         child = Child(name, process, log)
@@ -246,6 +250,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--timeout", type=float, default=120.0, help="wall seconds allowed for start-up")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     add_configuration_arguments(parser)
+    secure_links.add_arguments(parser)
     return parser
 
 
@@ -257,8 +262,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.bag and args.bag.exists():
         parser.error(f"--bag {args.bag} exists already; rosbag2 bags are never overwritten")
     env = stack_environment(args.domain_id, not args.network_discovery)
-    os.environ.update(env)  # this process's own node joins the same domain
     workdir = Path(tempfile.mkdtemp(prefix="tank_run_"))
+    links = tunnel.start_from_arguments(parser, args, env, workdir)  # --keys: this host's TLS links
+    env = env if links is None else links.enter(env)
+    os.environ.update(env)  # this process's own node joins the same domain
     run_file = workdir / "run.yaml"
     run_file.write_text(yaml.safe_dump(run_parameters(args, config, args.bag)))
     node_files = node_parameter_files(args, config, run_file)
@@ -269,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from tank_bringup_scripts.monitor import Monitor, StopRequested  # rclpy only from here on
 
-    stack = Stack(workdir, env)
+    stack = Stack(workdir, env, None if links is None else links.environment)
     monitor = None  # created once the children start: its rclpy start-up overlaps theirs
     stop = {"signal": None}
 
@@ -324,6 +331,8 @@ def main(argv: list[str] | None = None) -> int:
             stack.stop_all(monitor.spin)
             monitor.close()
             gc.freeze()  # as the nodes do (tank_plant.ros.runner.run_nodes): the exit need not collect the imports
+        if links is not None:
+            links.close()
         for s, handler in previous.items():
             signal.signal(s, handler)
     unclean = [c for c in stack.children if c.process.returncode not in (0, -signal.SIGINT, 130)]
