@@ -246,6 +246,9 @@ def run(results: dict) -> None:
         domain = DOMAIN_BASE + len(modes)
         ros["realtime"] = realtime_loop(domain, work)
         ros["fleet"] = fleet(domain + 1, work)
+        from bench.tls_bench import tls_loop  # here: it imports this module
+
+        ros["tls_loop"] = tls_loop(work)
     results["ros"] = ros
 
 
@@ -327,8 +330,12 @@ def markdown_lines(ros: dict) -> list[str]:
               "| CPU per tank-sample [ms] | RSS total [MB] | RSS per tank [MB] |", "|---|---|---|---|---|---|---|---|---|---|",
               f"| {fl['tanks']} | {fl['processes']} | {fl['startup_s']:.1f} | {fl['duration_s']:.0f} | {fl['samples']} | "
               f"{fl['missed_samples']} | {latency} | {fl['cpu_per_tank_sample_ms']:.2f} | {fl['rss_total_mb']:.0f} | "
-              f"{fl['rss_per_tank_mb']:.1f} |"]
-    return lines + [""]
+              f"{fl['rss_per_tank_mb']:.1f} |", ""]
+    if "tls_loop" in ros:
+        from bench.tls_bench import markdown_lines as tls_lines
+
+        lines += tls_lines(ros["tls_loop"])
+    return lines
 
 
 if __name__ == "__main__":

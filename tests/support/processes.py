@@ -186,8 +186,9 @@ class Echo(NodeProcess):
     """``tests/support/echo.py`` in its own process: like ``ros2 topic echo``, one JSON line
     per message (topic, type, receive wall time, node-clock time, data)."""
 
-    def __init__(self, topics: list[str], env: dict[str, str], log: Path, use_sim_time: bool = False) -> None:
-        argv = [sys.executable, str(SUPPORT / "echo.py"), *topics]
+    def __init__(self, topics: list[str], env: dict[str, str], log: Path, use_sim_time: bool = False,
+                 prefix: list[str] = ()) -> None:
+        argv = [*prefix, sys.executable, str(SUPPORT / "echo.py"), *topics]
         if use_sim_time:
             argv.append("--use-sim-time")
         super().__init__(argv, env, log, capture=True)

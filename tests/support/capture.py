@@ -1,0 +1,53 @@
+"""A packet capture on one network interface for the security tests: a raw AF_PACKET socket
+(needs root) read in a thread, every frame's bytes searched for marker strings (topic
+names in clear text). :class:`Capture` is a context manager; ``found`` holds the markers
+seen, ``frames`` and ``bytes`` what was read.
+"""
+from __future__ import annotations
+
+import select
+import socket
+import threading
+
+ETH_P_ALL = 0x0003
+POLL = 0.1  # s
+SNAPLEN = 65535
+
+
+class Capture:
+    def __init__(self, interface: str, markers: tuple[bytes, ...]) -> None:
+        self.interface, self.markers = interface, markers
+        self.found: set[bytes] = set()
+        self.frames = self.bytes = 0
+        self._stop = threading.Event()
+        self._sock = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, socket.htons(ETH_P_ALL))
+        self._sock.bind((interface, 0))
+        self._thread = threading.Thread(target=self._read, daemon=True)
+
+    def __enter__(self) -> Capture:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _read(self) -> None:
+        tail = b""  # the end of the previous frame: a marker is never split across frames, but cheap to allow
+        while not self._stop.is_set():
+            ready, _, _ = select.select([self._sock], [], [], POLL)
+            if not ready:
+                continue
+            frame = self._sock.recv(SNAPLEN)
+            self.frames += 1
+            self.bytes += len(frame)
+            data = tail + frame
+            for marker in self.markers:
+                if marker in data:
+                    self.found.add(marker)
+            tail = frame[-64:]
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join()
+        self._sock.close()
