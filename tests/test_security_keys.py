@@ -179,6 +179,26 @@ def test_participant_profile():
         participant_profile(base, plan, SLOTS, 7)
 
 
+def test_participant_profile_replaces_a_localhost_base():
+    """A base profile that keeps the stack on one host (UDP on loopback, other hosts'
+    participants ignored) becomes the TLS mode's: its transports and filters are gone."""
+    base = f"""<profiles xmlns="{FASTDDS_NS}">
+      <transport_descriptors><transport_descriptor><transport_id>udp_lo</transport_id><type>UDPv4</type>
+        <interfaceWhiteList><address>127.0.0.1</address></interfaceWhiteList></transport_descriptor></transport_descriptors>
+      <participant profile_name="p" is_default_profile="true"><rtps>
+        <ignore_participant_flags>FILTER_DIFFERENT_HOST</ignore_participant_flags>
+        <userTransports><transport_id>udp_lo</transport_id></userTransports>
+        <useBuiltinTransports>false</useBuiltinTransports>
+        <builtin><initialPeersList><locator><udpv4><address>127.0.0.1</address></udpv4></locator></initialPeersList>
+        </builtin></rtps></participant></profiles>"""
+    root = ET.fromstring(participant_profile(base, Plan(17400, (parse_peer("10.0.0.2:17500"),)), 0, 7))
+    assert [d.findtext(_q("type")) for d in root.iter(_q("transport_descriptor"))] == ["TCPv4"]
+    rtps = root.find(f"{_q('participant')}/{_q('rtps')}")
+    assert [t.text for t in rtps.iter(_q("transport_id"))] == ["tank_tls_tcp"]
+    assert not list(root.iter(_q("ignore_participant_flags"))) and not list(root.iter(_q("udpv4")))
+    assert rtps.findtext(_q("useBuiltinTransports")) == "false"
+
+
 def test_tunnel_configuration(tmp_path):
     """Both ends verify the chain against the authority, TLS 1.3 only; each client checks that
     the peer's certificate names the address it connects to."""

@@ -44,9 +44,12 @@ TRANSPORT_ID = "tank_tls_tcp"
 #: that runs no process costs a tunnel connection that its host closes again.
 LEASE_ANNOUNCEMENT_S = 1.0
 #: Elements of the base profile's participant that the TLS profile replaces.
+#: (A base profile that keeps the stack on one host, by its transports or by ignoring other
+#: hosts' participants, must not keep the TLS mode's hosts apart.)
 REPLACED_RTPS = ("userTransports", "useBuiltinTransports", "builtinTransports", "defaultUnicastLocatorList",
-                 "defaultMulticastLocatorList", "participantID")
-REPLACED_BUILTIN = ("initialPeersList", "metatrafficUnicastLocatorList", "metatrafficMulticastLocatorList")
+                 "defaultMulticastLocatorList", "participantID", "ignore_participant_flags")
+REPLACED_BUILTIN = ("initialPeersList", "metatrafficUnicastLocatorList", "metatrafficMulticastLocatorList",
+                    "ignore_participant_flags")
 
 
 @dataclass(frozen=True)
