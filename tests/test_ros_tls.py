@@ -21,6 +21,7 @@ import json
 import os
 import re
 import sys
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
@@ -49,6 +50,7 @@ SUBNET = "10.215.{}.{}"
 BRIDGE_ADDRESS = 254
 STACK_PORT, PORT_STEP, INTRUDER_PORT = 17400, 100, 16000
 MARKERS = (b"inlet_flow", b"rt/tank", b"RTPS")
+INTRUDER_ANNOUNCEMENT = 4  # s between an intruder's announcements (_slower)
 ECHO_SLOT = 7  # the plants host's test subscriber (slots 0, 1: the fleet's watcher and child)
 
 
@@ -114,6 +116,21 @@ def _intruder_tunnel(plan, directory: Path, kind: str, logdir: Path) -> Path:
     config = logdir / "stunnel.conf"
     config.write_text("\n".join(lines) + "\n")
     return config
+
+
+def _slower(profile: str) -> str:
+    """An intruder's profile announcing every INTRUDER_ANNOUNCEMENT s: each announcement is a
+    TLS handshake with every slot of the stack, which the stack refuses at a cost; the
+    attack is the same at any rate (a denial of service is not what these tests are about,
+    see docs/security.md), and the five intruders at the stack's own rate took about 100
+    handshakes a second from the plants' host."""
+    from tank_bringup_scripts.secure_links import FASTDDS_NS
+
+    ET.register_namespace("", FASTDDS_NS)
+    root = ET.fromstring(profile)
+    for lease in root.iter(f"{{{FASTDDS_NS}}}leaseAnnouncement"):
+        lease.find(f"{{{FASTDDS_NS}}}sec").text = str(INTRUDER_ANNOUNCEMENT)
+    return ET.tostring(root, encoding="unicode")
 
 
 def _last_report(process: NodeProcess) -> dict:
@@ -205,8 +222,8 @@ class TLSFleet:
         config = _intruder_tunnel(plan, directory, kind, logdir)
         self._start([*hosts.exec_prefix(self.netns[kind]), "stunnel4", str(config)], env, logdir / "stunnel.out")
         profile = logdir / "profile.xml"
-        profile.write_text(participant_profile(Path(env[DISCOVERY_PROFILE_VARIABLE]).read_text(), plan, 0,
-                                               int(self.domain)))
+        profile.write_text(_slower(participant_profile(Path(env[DISCOVERY_PROFILE_VARIABLE]).read_text(), plan, 0,
+                                                       int(self.domain))))
         intruder_env = {k: v for k, v in env.items() if k != "FASTDDS_BUILTIN_TRANSPORTS"}
         intruder_env.update({DISCOVERY_PROFILE_VARIABLE: str(profile), "ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"})
         return self._start(argv, intruder_env, logdir / "intruder.log")

@@ -24,6 +24,7 @@ STUNNEL_NAMES = ("stunnel4", "stunnel")
 #: Wall seconds stunnel may take to listen on every port, and to stop.
 START_TIMEOUT, STOP_TIMEOUT = 10.0, 5.0
 POLL = 0.02
+LISTEN_STATE = "0A"  # TCP_LISTEN in /proc/net/tcp
 PROFILE_VARIABLE = "FASTRTPS_DEFAULT_PROFILES_FILE"
 #: Variables that would give the nodes other transports or peers than the profile's.
 CLEARED_VARIABLES = ("FASTDDS_BUILTIN_TRANSPORTS", "ROS_STATIC_PEERS", "ROS_LOCALHOST_ONLY")
@@ -42,13 +43,23 @@ def stunnel_binary() -> str:
 
 
 def _listening(pid: int) -> set[tuple[str, int]]:
-    import psutil
+    """(address, port) of the TCP sockets listening in the network namespace of process
+    ``pid`` (its /proc/PID/net/tcp: psutil sees this process's namespace only)."""
+    import socket
+    import struct
 
     try:
-        return {(c.laddr.ip, c.laddr.port) for c in psutil.Process(pid).net_connections(kind="tcp")
-                if c.status == psutil.CONN_LISTEN}
-    except psutil.NoSuchProcess:
+        rows = Path(f"/proc/{pid}/net/tcp").read_text().splitlines()[1:]
+    except OSError:
         return set()
+    out = set()
+    for row in rows:
+        fields = row.split()
+        if fields[3] != LISTEN_STATE:
+            continue
+        address, port = fields[1].split(":")
+        out.add((socket.inet_ntoa(struct.pack("<I", int(address, 16))), int(port, 16)))
+    return out
 
 
 class Links:
