@@ -167,8 +167,10 @@ class TLSFleet:
         stack_hosts = {name: Host(self.addresses[name], ports[name]) for name in HOSTS}
         self.report = base / "fleet.json"
         self.fleets: dict[str, NodeProcess] = {}
-        self.captures = {"plants": Capture(self.veth["plants"] + "a", MARKERS),
-                         "plain UDP": Capture(self.veth["plain UDP"] + "a", MARKERS)}
+        # what the stack's hosts send, on the plants' link; what the plain-UDP intruder sends, on its own
+        self.captures = {"plants": Capture(self.veth["plants"] + "a", MARKERS, self.addresses.values()),
+                         "plain UDP": Capture(self.veth["plain UDP"] + "a", MARKERS,
+                                              [SUBNET.format(x, INTRUDERS["plain UDP"])])}
         for capture in self.captures.values():
             capture.__enter__()
         try:
@@ -302,8 +304,8 @@ def test_control_intruder_with_a_valid_certificate_matches(tls_fleet):
 
 
 def test_capture_holds_no_topic_name(tls_fleet):
-    """On the plants' link: traffic, but no topic name and no RTPS header in clear text; on the
-    plain-UDP intruder's link the same capture finds them."""
+    """On the plants' link, what the stack's hosts send: traffic, but no topic name and no RTPS
+    header in clear text; what the plain-UDP intruder sends, on its link: both."""
     tls, udp = tls_fleet.captures["plants"], tls_fleet.captures["plain UDP"]
     assert tls.bytes > 100_000, tls.bytes
     assert tls.found == set(), tls.found

@@ -1,22 +1,28 @@
 """A packet capture on one network interface for the security tests: a raw AF_PACKET socket
 (needs root) read in a thread, every frame's bytes searched for marker strings (topic
-names in clear text). :class:`Capture` is a context manager; ``found`` holds the markers
-seen, ``frames`` and ``bytes`` what was read.
+names in clear text). With ``sources``, only IPv4 frames sent from those addresses count
+(on a bridge, other hosts' multicast reaches every link). :class:`Capture` is a context
+manager; ``found`` holds the markers seen, ``frames`` and ``bytes`` what was counted.
 """
 from __future__ import annotations
 
 import select
 import socket
 import threading
+from collections.abc import Iterable
 
 ETH_P_ALL = 0x0003
+ETHERTYPE = slice(12, 14)
+IPV4 = b"\x08\x00"
+IPV4_SOURCE = slice(26, 30)  # in the frame: 14 bytes of Ethernet header, then byte 12 of the IP header
 POLL = 0.1  # s
 SNAPLEN = 65535
 
 
 class Capture:
-    def __init__(self, interface: str, markers: tuple[bytes, ...]) -> None:
+    def __init__(self, interface: str, markers: tuple[bytes, ...], sources: Iterable[str] | None = None) -> None:
         self.interface, self.markers = interface, markers
+        self.sources = None if sources is None else {socket.inet_aton(a) for a in sources}
         self.found: set[bytes] = set()
         self.frames = self.bytes = 0
         self._stop = threading.Event()
@@ -38,6 +44,8 @@ class Capture:
             if not ready:
                 continue
             frame = self._sock.recv(SNAPLEN)
+            if self.sources is not None and (frame[ETHERTYPE] != IPV4 or frame[IPV4_SOURCE] not in self.sources):
+                continue
             self.frames += 1
             self.bytes += len(frame)
             data = tail + frame
