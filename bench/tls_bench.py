@@ -4,7 +4,8 @@ publisher on another (a network namespace joined by a veth pair, its own /dev/sh
 every sample's level and flow cross the link once each way. Latency publication to
 publication by the DDS source timestamps, as :func:`bench.ros_bench.realtime_loop`.
 
-``python -m bench.tls_bench`` runs it alone and prints the JSON; :func:`run` stores it under
+``python -m bench.tls_bench`` runs it alone and prints the JSON (each transport in a process
+of its own: Fast DDS reads its profile once per process); :func:`run` stores it under
 ``results['ros']['tls_loop']``. Needs root (the namespace) and stunnel; without them the
 result says why it was not measured.
 """
@@ -116,40 +117,52 @@ def _loop(here, there, work: Path) -> dict:
     return {"samples": len(levels), "missed_deadlines": missed, "latency_s": _distribution(latencies)}
 
 
-def tls_loop(work: Path) -> dict:
-    """The loop over plain UDP, then over the TLS mode, between this host and the other."""
-    reason = cannot_measure()
-    if reason:
-        return {"measured": False, "reason": reason}
+def measure(transport: str, work: Path) -> dict:
+    """One loop, ``udp`` or ``tls``, between this host and the other (which must exist). Fast
+    DDS reads its profile once per process: each transport needs a process of its own."""
     from tank_bringup_scripts import keys
     from tank_bringup_scripts.run import stack_environment
     from tank_bringup_scripts.secure_links import Host, Plan
     from tank_bringup_scripts.tunnel import open_links
 
+    base = stack_environment(DOMAIN, False)
+    work.mkdir(parents=True, exist_ok=True)
+    if transport == "udp":
+        udp = base | {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET", "FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}
+        udp_here, udp_there = udp | {"ROS_STATIC_PEERS": THERE}, udp | {"ROS_STATIC_PEERS": HERE}
+        return _loop(lambda _slot: udp_here, lambda _slot: udp_there, work)
     authority = keys.new_authority()
     dirs = {}
     for name, address in (("here", HERE), ("there", THERE)):
         key, cert = keys.issue_host_certificate(authority, name, [address])
         dirs[name] = work / "keys" / name
         keys.write_key_directory(dirs[name], authority.certificate, key, cert)
-    base = stack_environment(DOMAIN, False)
+    links_here = open_links(Plan(PORT_HERE, (Host(THERE, PORT_THERE),)), dirs["here"], None, base, work)
+    try:
+        links_there = open_links(Plan(PORT_THERE, (Host(HERE, PORT_HERE),)), dirs["there"], None, base,
+                                 work / "there", prefix=["ip", "netns", "exec", NAMESPACE])
+        try:
+            return _loop(links_here.environment, links_there.environment, work)
+        finally:
+            links_there.close()
+    finally:
+        links_here.close()
+
+
+def tls_loop(work: Path) -> dict:
+    """The loop over plain UDP, then over the TLS mode, between this host and the other, each
+    in a process of its own (``python -m bench.tls_bench --one TRANSPORT DIR``)."""
+    reason = cannot_measure()
+    if reason:
+        return {"measured": False, "reason": reason}
     out = {"measured": True, "sample_time_s": LATENCY_SAMPLE_TIME, "duration_s": DURATION}
     with other_host():
-        udp = base | {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET", "FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}
-        udp_here, udp_there = udp | {"ROS_STATIC_PEERS": THERE}, udp | {"ROS_STATIC_PEERS": HERE}
-        (work / "udp").mkdir()
-        out["udp"] = _loop(lambda _slot: udp_here, lambda _slot: udp_there, work / "udp")
-        (work / "tls").mkdir()
-        links_here = open_links(Plan(PORT_HERE, (Host(THERE, PORT_THERE),)), dirs["here"], None, base, work / "tls")
-        try:
-            links_there = open_links(Plan(PORT_THERE, (Host(HERE, PORT_HERE),)), dirs["there"], None, base,
-                                     work / "tls" / "there", prefix=["ip", "netns", "exec", NAMESPACE])
-            try:
-                out["tls"] = _loop(links_here.environment, links_there.environment, work / "tls")
-            finally:
-                links_there.close()
-        finally:
-            links_here.close()
+        for transport in ("udp", "tls"):
+            done = subprocess.run([sys.executable, "-m", "bench.tls_bench", "--one", transport, str(work / transport)],
+                                  capture_output=True, text=True)
+            if done.returncode != 0:
+                raise RuntimeError(f"the {transport} loop failed:\n{done.stderr[-3000:]}")
+            out[transport] = json.loads(done.stdout.splitlines()[-1])
     return out
 
 
@@ -177,6 +190,9 @@ def run(results: dict) -> None:
 
 
 if __name__ == "__main__":
-    figures: dict = {}
-    run(figures)
-    print(json.dumps(figures, indent=2))
+    if sys.argv[1:2] == ["--one"]:
+        print(json.dumps(measure(sys.argv[2], Path(sys.argv[3]))))
+    else:
+        figures: dict = {}
+        run(figures)
+        print(json.dumps(figures, indent=2))
