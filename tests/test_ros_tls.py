@@ -167,8 +167,9 @@ class TLSFleet:
         stack_hosts = {name: Host(self.addresses[name], ports[name]) for name in HOSTS}
         self.report = base / "fleet.json"
         self.fleets: dict[str, NodeProcess] = {}
-        # what the stack's hosts send, on the plants' link; what the plain-UDP intruder sends, on its own
-        self.captures = {"plants": Capture(self.veth["plants"] + "a", MARKERS, self.addresses.values()),
+        # what the stack's hosts send over TCP (all the stack sends; their ICMP port-unreachable replies
+        # quote the plain-UDP intruder's packets), on the plants' link; what that intruder sends, on its own
+        self.captures = {"plants": Capture(self.veth["plants"] + "a", MARKERS, self.addresses.values(), tcp_only=True),
                          "plain UDP": Capture(self.veth["plain UDP"] + "a", MARKERS,
                                               [SUBNET.format(x, INTRUDERS["plain UDP"])])}
         for capture in self.captures.values():

@@ -1,7 +1,8 @@
 """A packet capture on one network interface for the security tests: a raw AF_PACKET socket
 (needs root) read in a thread, every frame's bytes searched for marker strings (topic
 names in clear text). With ``sources``, only IPv4 frames sent from those addresses count
-(on a bridge, other hosts' multicast reaches every link). :class:`Capture` is a context
+(on a bridge, other hosts' multicast reaches every link); with ``tcp_only``, only TCP (a
+host's ICMP "port unreachable" quotes the UDP packet it answers). :class:`Capture` is a context
 manager; ``found`` holds the markers seen, ``frames`` and ``bytes`` what was counted.
 """
 from __future__ import annotations
@@ -15,13 +16,16 @@ ETH_P_ALL = 0x0003
 ETHERTYPE = slice(12, 14)
 IPV4 = b"\x08\x00"
 IPV4_SOURCE = slice(26, 30)  # in the frame: 14 bytes of Ethernet header, then byte 12 of the IP header
+IPV4_PROTOCOL = 23  # byte 9 of the IP header
+TCP = 6
 POLL = 0.1  # s
 SNAPLEN = 65535
 
 
 class Capture:
-    def __init__(self, interface: str, markers: tuple[bytes, ...], sources: Iterable[str] | None = None) -> None:
-        self.interface, self.markers = interface, markers
+    def __init__(self, interface: str, markers: tuple[bytes, ...], sources: Iterable[str] | None = None,
+                 tcp_only: bool = False) -> None:
+        self.interface, self.markers, self.tcp_only = interface, markers, tcp_only
         self.sources = None if sources is None else {socket.inet_aton(a) for a in sources}
         self.found: set[bytes] = set()
         self.frames = self.bytes = 0
@@ -45,6 +49,8 @@ class Capture:
                 continue
             frame = self._sock.recv(SNAPLEN)
             if self.sources is not None and (frame[ETHERTYPE] != IPV4 or frame[IPV4_SOURCE] not in self.sources):
+                continue
+            if self.tcp_only and (len(frame) <= IPV4_PROTOCOL or frame[IPV4_PROTOCOL] != TCP):
                 continue
             self.frames += 1
             self.bytes += len(frame)
