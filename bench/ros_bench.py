@@ -255,6 +255,9 @@ def run(results: dict) -> None:
         from bench.opcua_bench import opcua_loop
 
         ros["opcua"] = opcua_loop(domain + 3, work)
+        from bench.tls_bench import tls_loop  # here: it imports this module
+
+        ros["tls_loop"] = tls_loop(work)
     from bench import live_bench  # it builds on this module's observer and helpers
 
     ros["live"] = live_bench.run()
@@ -361,6 +364,10 @@ def markdown_lines(ros: dict) -> list[str]:
         from bench import live_bench
 
         lines += ["", *live_bench.markdown_lines(ros["live"])]
+    if "tls_loop" in ros:
+        from bench.tls_bench import markdown_lines as tls_lines
+
+        lines += ["", *tls_lines(ros["tls_loop"])]
     return lines + [""]
 
 
