@@ -147,7 +147,7 @@ class TLSFleet:
     """The three stack hosts, the intruder hosts, the captures, and what the tests judge."""
 
     def __init__(self, base: Path, hosts: Hosts) -> None:
-        from tank_bringup_scripts.run import DISCOVERY_PROFILE_VARIABLE
+        from tank_bringup_scripts.discovery import PROFILE_VARIABLE as DISCOVERY_PROFILE_VARIABLE
         from tank_bringup_scripts.secure_links import Host, Plan, participant_profile
 
         self.processes: list[NodeProcess] = []
@@ -208,7 +208,7 @@ class TLSFleet:
 
     def _intruder(self, kind: str, address: str, index: int, stack_hosts, authority, env, hosts: Hosts,
                   base: Path) -> NodeProcess:
-        from tank_bringup_scripts.run import DISCOVERY_PROFILE_VARIABLE
+        from tank_bringup_scripts.discovery import PROFILE_VARIABLE as DISCOVERY_PROFILE_VARIABLE
         from tank_bringup_scripts.secure_links import Plan, participant_profile
 
         logdir = base / _slug(kind)
