@@ -258,6 +258,25 @@ def test_fleet_judges_each_sample():
     assert sorted(round(x, 6) for x in result.latencies) == sorted(round(x, 6) for x in (0.01, 0.6 * T_S, 0.02, 0.03))
 
 
+def test_fleet_judges_a_flow_that_overtook_its_level():
+    """A level can reach the watcher after the flow computed from it (over TCP, on the plants'
+    host, a level took up to 21 ms while the loop over three hosts took 5 ms): that flow is the
+    sample's, on time, not the next sample's flow T_s later; a late flow stays missed. Without
+    source timestamps the levels' reception times anchor the flows, as before."""
+    from tank_bringup_scripts.fleet import TankTiming, judge_window
+
+    levels = [0.0, T_S + 0.021, 2 * T_S]  # published at 0, T_s, 2 T_s; the second received 21 ms late
+    flows = [0.005, T_S + 0.005, 2 * T_S + 0.6 * T_S]  # the third sample's flow late
+    sent = {0.0: 0.0, T_S + 0.021: T_S, 2 * T_S: 2 * T_S} | {f: f - 0.001 for f in flows}
+    result = judge_window(TankTiming(levels, flows, sent), 0.0, 3 * T_S, T_S)
+    assert [round(w / T_S, 6) for w, _ in result.missed] == [2.0], result.missed
+    assert "the level 0.000 s in transit" in result.missed[0][1]
+    assert result.overtaken == 1
+    assert sorted(round(x, 6) for x in result.latencies) == sorted(round(x, 6) for x in (0.005, -0.016, 0.6 * T_S))
+    by_reception = judge_window(TankTiming(levels, flows), 0.0, 3 * T_S, T_S)
+    assert [round(w, 6) for w, _ in by_reception.missed] == [round(T_S + 0.021, 6), 2 * T_S], by_reception.missed
+
+
 def test_fleet_on_one_machine(fleet_runs):
     """4 tanks in 2 processes: every flow of 12 s of steady running on time as the test's own
     subscriber sees it and as the fleet's watcher reports; the fleet ends by itself after its

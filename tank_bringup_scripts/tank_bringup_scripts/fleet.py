@@ -17,8 +17,11 @@ A watcher in this process (outside the fleet) subscribes to every /tankN/level a
 /tankN/inlet_flow. Once every tank has published a flow and ``--warmup`` seconds have
 passed, it counts over ``--duration`` seconds, per tank and sample, whether the flow of
 the sample came on time: a flow received within T_s/2 after the sample's measured
-level (times of reception by the watcher's DDS reader). A sample is missed if its flow
-came later or not at all, or if its level never came (a gap in the levels). From psutil,
+level (times of reception by the watcher's DDS reader; the sample's flow is the first one
+received after the level was published, so a flow that reached the watcher before its own
+level is on time). A sample is missed if its flow came later or not at all, or if its level
+never came (a gap in the levels). Each missed sample is listed with the transit times
+(reception minus DDS source timestamp) of its level and flows. From psutil,
 over the same window, the CPU time of the children (user + system) gives the cost per
 tank and sample,
 
@@ -185,42 +188,67 @@ def run_worker(args: argparse.Namespace) -> int:
 
 @dataclass
 class TankTiming:
-    """Times [s] at which the watcher received one tank's levels and flows."""
+    """Times [s] at which the watcher received one tank's levels and flows, and for each
+    reception time the time its writer published the message (the DDS source timestamp, when
+    known), so that a missed sample tells which of its messages was late."""
 
     levels: list[float] = field(default_factory=list)
     flows: list[float] = field(default_factory=list)
+    sent: dict[float, float] = field(default_factory=dict)
+
+    def transit(self, received: float) -> str:
+        """``"0.012 s in transit"`` for a message received at ``received`` (its reception minus
+        its source timestamp), or ``"transit unknown"``."""
+        sent = self.sent.get(received)
+        return "transit unknown" if sent is None else f"{received - sent:.3f} s in transit"
+
+    def transits(self, received: list[float], start: float, end: float) -> list[float]:
+        """Reception minus source timestamp [s] of the messages of ``received`` (this tank's
+        levels or flows) received in [start, end)."""
+        return [t - self.sent[t] for t in received if start <= t < end and t in self.sent]
 
 
 @dataclass(frozen=True)
 class WindowResult:
     """One tank over the window: samples (levels received, plus those that never came), the
-    latency [s] from each level to the first flow after it (if one came within T_s), and the
-    missed samples as (seconds into the window, what went wrong)."""
+    latency [s] from each level to its sample's flow (if one came within T_s; negative if the
+    flow reached the watcher before its level did), the missed samples as (seconds into the
+    window, what went wrong), and how many samples' flows overtook their level."""
 
     samples: int
     latencies: list[float]
     missed: list[tuple[float, str]]
+    overtaken: int = 0
 
 
 def judge_window(timing: TankTiming, start: float, end: float, T_s: float) -> WindowResult:
-    """The samples whose level came in [start, end): on time if a flow came within
-    DEADLINE_FRACTION*T_s after the level. A level that never came (a gap of more than
-    GAP_FACTOR*T_s between levels, or none after the last one) is missed at the time it was
-    due, t_a + j*T_s, if that lies in [start, end - T_s/2) (a level due in the last half
-    sample may come after the window)."""
+    """The samples whose level came in [start, end): on time if the sample's flow came within
+    DEADLINE_FRACTION*T_s after the level. The sample's flow is the first flow received after
+    the level was published (its source timestamp; else its reception): the level reaches the
+    watcher by another path than the flow computed from it and may come after that flow (in
+    the TLS mode a level's transit to the watcher on its own host reached 21 ms, the loop's
+    median is 5 to 7 ms); that flow is then on time (latency <= 0), and the next sample's flow,
+    T_s later, is not this sample's. (A flow of the sample before received
+    after this level was published would count here too, but was missed there already.)
+    A level that never came (a gap of more than GAP_FACTOR*T_s between levels, or none after
+    the last one) is missed at the time it was due, t_a + j*T_s, if that lies in
+    [start, end - T_s/2) (a level due in the last half sample may come after the window)."""
     levels = sorted(timing.levels)
     flows = sorted(timing.flows)
     deadline = DEADLINE_FRACTION * T_s
     inside = [t for t in levels if start <= t < end]
-    latencies, missed = [], []
+    latencies, missed, overtaken = [], [], 0
     for t in inside:
-        i = bisect.bisect_right(flows, t)
-        if i < len(flows) and flows[i] - t < T_s:
+        i = bisect.bisect_right(flows, timing.sent.get(t, t))
+        paired = i < len(flows) and flows[i] - t < T_s
+        if paired:
             latencies.append(flows[i] - t)
+            overtaken += flows[i] < t
             if flows[i] - t > deadline:
-                missed.append((t - start, f"flow {flows[i] - t:.3f} s after the level"))
+                missed.append((t - start, f"flow {flows[i] - t:.3f} s after the level"
+                                          f"{_circumstances(timing, t, flows, i)}"))
         else:
-            missed.append((t - start, f"no flow within {T_s} s of the level"))
+            missed.append((t - start, f"no flow within {T_s} s of the level{_circumstances(timing, t, flows, i)}"))
     due = []  # when the levels that never came were due
     for a, b in zip(levels, levels[1:]):
         if b - a > GAP_FACTOR * T_s:
@@ -229,16 +257,33 @@ def judge_window(timing: TankTiming, start: float, end: float, T_s: float) -> Wi
     due += [last + j * T_s for j in range(1, math.ceil((end - last) / T_s) + 1)]
     never = [t for t in due if start <= t < end - T_s / 2]
     missed += [(t - start, "no level") for t in never]
-    return WindowResult(len(inside) + len(never), latencies, sorted(missed))
+    return WindowResult(len(inside) + len(never), latencies, sorted(missed), overtaken)
 
 
-def reception_times(times: list[float]) -> WithMessageInfo:
+def _circumstances(timing: TankTiming, level: float, flows: list[float], i: int) -> str:
+    """What a missed sample's messages did: the level's transit, that of the flow judged and
+    of the flow received before it."""
+    parts = [f"the level {timing.transit(level)}"]
+    if i < len(flows):
+        parts.append(f"the flow judged {timing.transit(flows[i])}")
+    if 0 < i <= len(flows):
+        parts.append(f"the flow before it received {level - flows[i - 1]:.3f} s before the level, "
+                     f"{timing.transit(flows[i - 1])}")
+    return f" ({'; '.join(parts)})"
+
+
+def reception_times(times: list[float], sent: dict[float, float]) -> WithMessageInfo:
     """A subscription callback that appends the message's reception time [s, system clock] to
     ``times``: the time the DDS reader stamped in the message info (else the present time), so
-    that the watcher's own executor does not blur the latencies."""
+    that the watcher's own executor does not blur the latencies; and records in ``sent`` when
+    its writer published it (the source timestamp)."""
     def received(_msg, message_info) -> None:
         stamp = message_info.get("received_timestamp") or 0
-        times.append(stamp / 1e9 if stamp > 0 else time.time())
+        at = stamp / 1e9 if stamp > 0 else time.time()
+        times.append(at)
+        source = message_info.get("source_timestamp") or 0
+        if source > 0:
+            sent[at] = source / 1e9
     return WithMessageInfo(received)
 
 
@@ -264,7 +309,8 @@ class Watcher:
         self.timing = {tank: TankTiming() for tank in range(1, tanks + 1)}
         for tank, timing in self.timing.items():
             for topic, times in ((Topics.LEVEL, timing.levels), (Topics.INLET_FLOW, timing.flows)):
-                self.node.create_subscription(Float64, f"{namespace(tank)}/{topic}", reception_times(times), DATA_QOS)
+                self.node.create_subscription(Float64, f"{namespace(tank)}/{topic}", reception_times(times, timing.sent),
+                                         DATA_QOS)
 
     def spin(self, seconds: float) -> None:
         end = time.monotonic() + seconds
@@ -300,9 +346,9 @@ def distribution(values: Sequence[float]) -> dict:
 
     v = np.asarray(values, dtype=float)
     if v.size == 0:
-        return {"n": 0, "p50": None, "p99": None, "max": None}
-    return {"n": int(v.size), "p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)),
-            "max": float(v.max())}
+        return {"n": 0, "min": None, "p50": None, "p99": None, "max": None}
+    return {"n": int(v.size), "min": float(v.min()), "p50": float(np.percentile(v, 50)),
+            "p99": float(np.percentile(v, 99)), "max": float(v.max())}
 
 
 class Fleet:
@@ -391,6 +437,10 @@ def measure(args: argparse.Namespace, tanks: int, env: dict[str, str], logdir: P
         "missed_at": [{"tank": namespace(t), "window_s": round(w, 3), "what": what}
                       for t, r in results.items() for w, what in r.missed][:MISSED_LISTED],
         "latency_s": distribution([x for r in results.values() for x in r.latencies]),
+        "flows_before_their_level": sum(r.overtaken for r in results.values()),
+        # from the writer's publication to the watcher's reception, per topic
+        "level_transit_s": distribution([x for t in watcher.timing.values() for x in t.transits(t.levels, start, end)]),
+        "flow_transit_s": distribution([x for t in watcher.timing.values() for x in t.transits(t.flows, start, end)]),
         "cpu_s": sum(cpu), "cpu_cores": sum(cpu) / window, "cpu_cores_per_process": [c / window for c in cpu],
         "cpu_per_tank_sample_ms": 1e3 * sum(cpu) / nominal_samples,
         "rss_total_mb": sum(rss) / MEGABYTE, "rss_per_tank_mb": sum(rss) / MEGABYTE / tanks,
