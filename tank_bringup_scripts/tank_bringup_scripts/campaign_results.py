@@ -141,7 +141,14 @@ def draw_figures(rows: list[dict[str, Any]], out: Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    written = []
+    written: list[Path] = []
+
+    def save(fig, name: str) -> None:
+        fig.tight_layout()
+        written.append(out / name)
+        fig.savefig(written[-1], dpi=100)
+        plt.close(fig)
+
     modes = sorted({r["mode"] for r in rows})
     scenarios = sorted({r["scenario"] for r in rows})
     fig, axes = plt.subplots(1, len(scenarios), figsize=(6 * len(scenarios), 4), squeeze=False)
@@ -150,10 +157,7 @@ def draw_figures(rows: list[dict[str, Any]], out: Path) -> list[Path]:
         ax.boxplot(data, tick_labels=[m.upper() for m in modes], whis=(5, 95))
         ax.set_title(f"IAE per mode, scenario {scenario}")
         ax.set_ylabel("IAE [m s]")
-    fig.tight_layout()
-    written.append(out / "iae_distribution.png")
-    fig.savefig(written[-1], dpi=100)
-    plt.close(fig)
+    save(fig, "iae_distribution.png")
     if any("k_v_factor" in r for r in rows):
         fig, ax = plt.subplots(figsize=(7, 4))
         for mode in modes:
@@ -163,10 +167,7 @@ def draw_figures(rows: list[dict[str, Any]], out: Path) -> list[Path]:
         ax.set_xlabel("k_v of the plant against the model [%]")
         ax.set_ylabel("IAE [m s]")
         ax.legend()
-        fig.tight_layout()
-        written.append(out / "iae_vs_kv.png")
-        fig.savefig(written[-1], dpi=100)
-        plt.close(fig)
+        save(fig, "iae_vs_kv.png")
     groups = _groups(rows)
     if len({point for _, _, point in groups}) > 1:
         fig, ax = plt.subplots(figsize=(7, 4))
@@ -183,8 +184,5 @@ def draw_figures(rows: list[dict[str, Any]], out: Path) -> list[Path]:
         ax.set_ylabel("median IAE [m s]")
         ax.set_title("tuning grid: IAE against input movement (lines: Pareto fronts)")
         ax.legend()
-        fig.tight_layout()
-        written.append(out / "pareto.png")
-        fig.savefig(written[-1], dpi=100)
-        plt.close(fig)
+        save(fig, "pareto.png")
     return written

@@ -7,14 +7,16 @@ from collections.abc import Sequence
 
 
 def judge_latencies(levels: Sequence[float], flows: Sequence[float], deadline: float,
-                    horizon: float) -> tuple[list[float], list[tuple[float, str]]]:
-    """The latency [s] from each level to the first flow after it, if one came within
-    ``horizon`` s; and the levels that missed the ``deadline`` (<= ``horizon``) as (level
-    time, what went wrong): a flow later than it, or no flow within ``horizon``."""
+                    horizon: float, after: Sequence[float] | None = None) -> tuple[list[float], list[tuple[float, str]]]:
+    """The latency [s] from each level to the first flow after it (after ``after[i]`` for
+    level i, e.g. the time it was published, when it may reach the judge after its flow: that
+    latency is then <= 0), if one came within ``horizon`` s; and the levels that missed the
+    ``deadline`` (<= ``horizon``) as (level time, what went wrong): a flow later than it, or
+    no flow within ``horizon``."""
     flows = sorted(flows)
     latencies, missed = [], []
-    for t in levels:
-        i = bisect.bisect_right(flows, t)
+    for k, t in enumerate(levels):
+        i = bisect.bisect_right(flows, t if after is None else after[k])
         if i < len(flows) and flows[i] - t <= horizon:
             latencies.append(flows[i] - t)
             if flows[i] - t > deadline:
