@@ -29,7 +29,7 @@ import pytest
 from support.capture import Capture
 from support.limits import Q_MAX, Q_MIN, T_S
 from support.netns import Hosts, cannot_make_netns
-from support.processes import SUPPORT, Echo, NodeProcess, ros_environment, stop_all, wait_for
+from support.processes import SUPPORT, Echo, NodeProcess, network_environment, ros_environment, stop_all, wait_for
 
 pytestmark = [pytest.mark.ros, pytest.mark.realtime,
               pytest.mark.skipif(bool(cannot_make_netns()), reason=cannot_make_netns() or "ok")]
@@ -217,8 +217,8 @@ class TLSFleet:
         argv = [*_in_host(hosts, self.netns[kind]), sys.executable, str(SUPPORT / "intruder.py"),
                 f"{levels[0]}-{levels[1]}", f"{flows[0]}-{flows[1]}", str(INTRUDER_FLOW), "600"]
         if kind == "plain UDP":
-            intruder_env = dict(env, ROS_AUTOMATIC_DISCOVERY_RANGE="SUBNET", FASTDDS_BUILTIN_TRANSPORTS="UDPv4",
-                                ROS_STATIC_PEERS=";".join(h.address for h in stack_hosts.values()))
+            intruder_env = dict(network_environment(env, (h.address for h in stack_hosts.values())),
+                                FASTDDS_BUILTIN_TRANSPORTS="UDPv4")
             return self._start(argv, intruder_env, logdir / "intruder.log")
         plan = Plan(INTRUDER_PORT + PORT_STEP * index, tuple(stack_hosts.values()))
         directory = _intruder_material(base / "intruder_keys", authority, kind, address)
@@ -306,8 +306,9 @@ def test_control_intruder_with_a_valid_certificate_matches(tls_fleet):
 
 def test_capture_holds_no_topic_name(tls_fleet):
     """On the plants' link, what the stack's hosts send: traffic, but no topic name and no RTPS
-    header in clear text; what the plain-UDP intruder sends, on its link: both."""
+    header in clear text; what the plain-UDP intruder sends on its link (the network profile's
+    discovery, which no stack host answers, so no endpoint and no topic name follows): RTPS in clear."""
     tls, udp = tls_fleet.captures["plants"], tls_fleet.captures["plain UDP"]
     assert tls.bytes > 100_000, tls.bytes
     assert tls.found == set(), tls.found
-    assert {b"inlet_flow", b"RTPS"} <= udp.found, udp.found
+    assert b"RTPS" in udp.found, udp.found
