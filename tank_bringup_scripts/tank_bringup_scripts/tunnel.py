@@ -16,6 +16,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from tank_bringup_scripts.discovery import NETWORK_RANGE, PROFILE_VARIABLE, RANGE_VARIABLE
 from tank_bringup_scripts.keys import KeyFileError, _write_private, check_key_directory, key_bytes, read_password
 from tank_bringup_scripts.secure_links import (
     SLOTS, Plan, TunnelFiles, listening_ports, participant_profile, plan_from_arguments, tunnel_configuration)
@@ -25,7 +26,6 @@ STUNNEL_NAMES = ("stunnel4", "stunnel")
 START_TIMEOUT, STOP_TIMEOUT = 10.0, 5.0
 POLL = 0.02
 LISTEN_STATE = "0A"  # TCP_LISTEN in /proc/net/tcp
-PROFILE_VARIABLE = "FASTRTPS_DEFAULT_PROFILES_FILE"
 #: Variables that would give the nodes other transports or peers than the profile's.
 CLEARED_VARIABLES = ("FASTDDS_BUILTIN_TRANSPORTS", "ROS_STATIC_PEERS", "ROS_LOCALHOST_ONLY")
 
@@ -80,7 +80,7 @@ class Links:
             profile.write_text(participant_profile(self.base, self.plan, slot, self.domain_id))
         env = {k: v for k, v in self.env.items() if k not in CLEARED_VARIABLES}
         # SUBNET: rmw_fastrtps leaves the profile's transports and peers alone
-        env.update({PROFILE_VARIABLE: str(profile), "ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"})
+        env.update({PROFILE_VARIABLE: str(profile), RANGE_VARIABLE: NETWORK_RANGE})
         return env
 
     def enter(self, env: dict[str, str]) -> dict[str, str]:
