@@ -189,7 +189,7 @@ def test_a_killed_campaign_resumes_to_the_uninterrupted_table(embedded, tmp_path
 
 # -- a real cluster over two other hosts -----------------------------------------------------------
 
-SUBNET = "10.215.{}.{}"
+SUBNET = "10.216.{}.{}"  # not the TLS tests' subnet: the two may run at once
 
 
 @pytest.mark.ros

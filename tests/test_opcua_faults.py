@@ -1,7 +1,7 @@
 """Faults of the OPC UA bridge against the real PLC stand-in: real asyncua server and bridge
 processes, real DDS, the test's own OPC UA client to fault the stand-in and look at it."""
 import asyncio
-import signal
+import os
 import time
 
 import pytest
@@ -9,9 +9,10 @@ from asyncua import Client, ua
 from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Float64
 
+from support.netns import Hosts, cannot_make_netns, ip
 from support.opcua import PASSWORD, OpcUaRig
 from support.probe import Probe
-from support.processes import start_node, wait_for
+from support.processes import start_node, stop_all, wait_for
 from tank_plant.opcua_tags import STAND_IN_TAGS
 
 pytestmark = [pytest.mark.ros, pytest.mark.realtime]
@@ -22,17 +23,45 @@ FAST = {"sample_time": 0.5, "request_timeout": 0.3}
 ERROR, WARN, OK = 2, 1, 0
 
 
-@pytest.fixture
-def rig(tmp_path, ros_env, stop_at_teardown):
-    rig = OpcUaRig(tmp_path, ros_env)
-    rig.processes = stop_at_teardown
+#: The PLC's host of the network-cut test (a network namespace): its subnet, this side's
+#: address and the PLC's.
+PLC_SUBNET = "10.217.{}.{}"
+HERE, PLC = 1, 2
+
+
+def _with_probe(rig, ros_env, processes):
+    rig.processes = processes
     probe = Probe(ros_env)
     for topic in ("/tank/level", "/tank/applied_inlet_flow"):
         probe.subscribe(topic, Float64)
     probe.subscribe("/diagnostics", DiagnosticArray)
     rig.probe = probe
+    return rig
+
+
+@pytest.fixture
+def rig(tmp_path, ros_env, stop_at_teardown):
+    rig = _with_probe(OpcUaRig(tmp_path, ros_env), ros_env, stop_at_teardown)
     yield rig
-    probe.close()
+    rig.probe.close()
+
+
+@pytest.fixture
+def remote_rig(tmp_path, ros_env, stop_at_teardown):
+    """The rig with the stand-in on another host (a network namespace on a veth link); ``rig.cut(on)``
+    takes the PLC's end of the link down (a pulled cable: no reset, no error, packets lost) or up."""
+    x = os.getpid() % 200 + 20
+    namespace, veth = f"tankplc{os.getpid() % 10000}", f"vp{os.getpid() % 100000}"
+    with Hosts() as hosts:
+        hosts.host(namespace, veth, PLC_SUBNET.format(x, PLC), here=PLC_SUBNET.format(x, HERE))
+        rig = _with_probe(OpcUaRig(tmp_path, ros_env, address=PLC_SUBNET.format(x, PLC),
+                                   server_prefix=hosts.exec_prefix(namespace)), ros_env, stop_at_teardown)
+        rig.cut = lambda on: ip("-n", namespace, "link", "set", veth + "b", "down" if on else "up")
+        try:
+            yield rig
+        finally:
+            rig.probe.close()
+            stop_all(stop_at_teardown)  # before the namespace goes
 
 
 def _start(rig, what, *args, **kwargs):
@@ -211,11 +240,13 @@ def test_a_server_whose_certificate_the_bridge_does_not_trust_is_refused(rig):
     assert rig.probe.count("/tank/level") == 0
 
 
-def test_connection_lost_mid_run_and_back_no_stale_level_loop_back_within_two_samples(rig):
-    """The loop (estimator, controller, bridge, stand-in) on wall time at T_s = 2 s, at rest at
-    0.4 m; the PLC stops answering (SIGSTOP: like a pulled cable, no TCP reset) for OUTAGE s,
-    past the estimator's stale_after and the PLC's own command_timeout (6 s: its valve closes),
-    then answers again (SIGCONT)."""
+@pytest.mark.skipif(bool(cannot_make_netns()), reason=cannot_make_netns() or "ok")
+def test_connection_lost_mid_run_and_back_no_stale_level_loop_back_within_two_samples(remote_rig):
+    """The loop (estimator, controller, bridge; the stand-in on another host) on wall time at
+    T_s = 2 s, at rest at 0.4 m; the network is cut at the PLC's end of the link (no TCP reset,
+    packets lost) for OUTAGE s, past the estimator's stale_after and the PLC's own
+    command_timeout (6 s: its valve closes), then restored."""
+    rig = remote_rig
     T_s, rate, outage = 2.0, 0.01, 10.0
     rig.probe.subscribe("/tank/inlet_flow", Float64)
     server = _start(rig, "server")
@@ -225,15 +256,16 @@ def test_connection_lost_mid_run_and_back_no_stale_level_loop_back_within_two_sa
     _start(rig, "bridge", **{"reconnect.max_delay": 1.0})
     controller = lambda since=0.0: [s for s in rig.probe.statuses("/tank/controller", since) if "t_s" in s]  # noqa: E731
     wait_for(lambda: sum(s["message"] == "optimal" for s in controller()) >= 4, 90, "the loop to run")
+    assert server.alive()
     t_stop = time.monotonic()
-    server.signal(signal.SIGSTOP)
+    rig.cut(True)
     try:
         wait_for(lambda: any(s["message"] == "safe input: estimate stale" for s in controller(t_stop)), 20,
                  "the controller's stale-estimate path")
         wait_for(lambda: any(s["level"] == ERROR for s in _statuses(rig, t_stop)), 5, "the bridge's ERROR")
         wait_for(lambda: time.monotonic() - t_stop >= outage, 2 * outage, "the end of the outage")
     finally:
-        server.signal(signal.SIGCONT)
+        rig.cut(False)
     t_cont = time.monotonic()
     wait_for(lambda: len(rig.probe.received("/tank/level", t_cont)) >= 4, 30, "levels after the reconnection")
     wait_for(lambda: sum(s["message"] == "optimal" for s in controller(t_cont)) >= 2, 20, "the loop back")
@@ -249,16 +281,16 @@ def test_connection_lost_mid_run_and_back_no_stale_level_loop_back_within_two_sa
     normal = next(s for s in controller(t_cont) if s["message"] == "optimal")
     assert normal["wall"] - t_first <= 2 * T_s + 0.5, (normal["wall"] - t_first)
     # the first commands after the reconnection: within the rate limit of the applied flow and of
-    # each other. The applied flow is the PLC's fail-safe 0 (its watchdog fired first after SIGCONT)
-    # or the last command before the stop (the bridge's write queued in the socket came first: a
-    # frozen stand-in is no network cut, and either order happens)
+    # each other. The applied flow is the PLC's fail-safe 0 (its watchdog fired during the cut) or
+    # the last command before the cut (a write of the old connection, retransmitted by TCP once the
+    # link is back, reached the PLC before its first read: either order can happen)
     applied = [m.msg.data for m in rig.probe.received("/tank/applied_inlet_flow", t_cont)]
     flows = [m.msg.data for m in rig.probe.received("/tank/inlet_flow", t_first)]
     commanded = [m.msg.data for m in rig.probe.received("/tank/inlet_flow") if m.wall < t_stop]
     assert applied[0] in (0.0, commanded[-1]), (applied[:3], commanded[-3:])
     steps = [abs(b - a) for a, b in zip([applied[0], *flows], flows)]
     assert max(steps[:4]) <= rate + 1e-9, (applied[:4], flows[:4])
-    # the levels after it are the tank's now, not the frozen tag of before the stop
+    # the levels after it are the tank's now, not the last tag read before the cut
     levels = [m.msg.data for m in rig.probe.received("/tank/level", t_cont)]
     before = rig.probe.received("/tank/level")
     last_before = [m.msg.data for m in before if m.wall < t_stop][-1]

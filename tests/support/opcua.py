@@ -5,13 +5,15 @@ processes, and an OPC UA client of the test's own (asyncua) to look at and fault
 an untrusted client's and an impostor server's, and a password file; it starts
 ``python -m tank_plant.opcua_server`` (waiting for its ``stand-in ready`` line) and
 ``python -m tank_plant.opcua_bridge`` with their parameters. :meth:`OpcUaRig.client` runs one
-coroutine against the stand-in in a session of the trusted bridge certificate.
+coroutine against the stand-in in a session of the trusted bridge certificate. The stand-in
+may run on another host (``address`` and ``server_prefix``: a network namespace's address and
+its command prefix), so that a test can cut the network between it and the bridge.
 """
 from __future__ import annotations
 
 import asyncio
 import sys
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -30,21 +32,23 @@ STAND_IN_START = 60.0
 
 
 class OpcUaRig:
-    def __init__(self, directory: Path, env: dict[str, str]) -> None:
-        self.dir, self.env = Path(directory), env
+    def __init__(self, directory: Path, env: dict[str, str], address: str = "127.0.0.1",
+                 server_prefix: Sequence[str] = ()) -> None:
+        self.dir, self.env, self.server_prefix = Path(directory), env, list(server_prefix)
         keys = self.dir / "keys"
-        self.server = make_certificate(keys, "stand_in", STAND_IN_URI, server=True)
+        self.server = make_certificate(keys, "stand_in", STAND_IN_URI, server=True,
+                                       hostnames=("localhost", "127.0.0.1", address))
         self.bridge = make_certificate(keys, "bridge", BRIDGE_URI)
         self.stranger = make_certificate(keys, "stranger", BRIDGE_URI)  # a client the stand-in does not trust
         self.impostor = make_certificate(keys, "impostor", STAND_IN_URI, server=True)  # not the stand-in's
         self.password_file = keys / "password"
         self.password_file.write_text(PASSWORD + "\n")
         self.port = free_port()
-        self.endpoint = f"opc.tcp://127.0.0.1:{self.port}/tank"
+        self.endpoint = f"opc.tcp://{address}:{self.port}/tank"
 
     def start_server(self, plant: dict[str, Any] | None = None, name: str = "stand_in") -> NodeProcess:
         """The stand-in with the plant parameters ``plant`` (e.g. command_timeout), once it serves."""
-        argv = [sys.executable, "-m", "tank_plant.opcua_server", "--endpoint", self.endpoint,
+        argv = [*self.server_prefix, sys.executable, "-m", "tank_plant.opcua_server", "--endpoint", self.endpoint,
                 "--certificate", str(self.server.certificate), "--private-key", str(self.server.private_key),
                 "--trust", str(self.bridge.certificate), "--password-file", str(self.password_file)]
         if plant:
