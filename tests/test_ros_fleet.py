@@ -113,15 +113,21 @@ class FleetRun:
         # its start and end, resident memory [bytes] per child at its end
         self.cpu_at: dict[str, list[float]] = {}
         self.rss_at_end: list[int] = []
+        # and of the fleet commands' own processes (their watchers), likewise
+        self.watcher_cpu_at: dict[str, list[float]] = {}
+        self.watcher_rss_at_end: list[int] = []
 
     def measure(self, now: float) -> None:
         """Read the children's CPU times at the window's start and end, their RSS at its end."""
         children = [c for cs in self.children.values() for c in cs]
+        watchers = [psutil.Process(f.pid) for f in self.fleets.values()]
         for edge, at in (("start", self.start), ("end", self.end)):
             if edge not in self.cpu_at and now >= at:
                 self.cpu_at[edge] = [c.cpu_times().user + c.cpu_times().system for c in children]
+                self.watcher_cpu_at[edge] = [w.cpu_times().user + w.cpu_times().system for w in watchers]
                 if edge == "end":
                     self.rss_at_end = [c.memory_info().rss for c in children]
+                    self.watcher_rss_at_end = [w.memory_info().rss for w in watchers]
 
     def alive(self) -> bool:
         return all(f.alive() for f in self.fleets.values())
@@ -320,6 +326,14 @@ def test_fleet_on_one_machine(fleet_runs):
     assert report["rss_per_tank_mb"] == pytest.approx(report["rss_total_mb"] / tanks)
     assert sorted(report["rss_per_process_mb"]) == pytest.approx(sorted(r / 2 ** 20 for r in run.rss_at_end), rel=0.25)
     assert report["children_exit_codes"] == [0, 0], "the children stopped by themselves on SIGINT"
+    # The watcher's own process (the fleet command) likewise: its CPU per second within 50 %
+    # (plus 0.02 cores: 4 tanks cost it little), its RSS within 25 %, and the cost with it.
+    watcher = sum(b - a for a, b in zip(run.watcher_cpu_at["start"], run.watcher_cpu_at["end"])) / WINDOW
+    assert abs(report["watcher_cpu_cores"] - watcher) <= 0.5 * watcher + 0.02, (report["watcher_cpu_cores"], watcher)
+    assert report["watcher_rss_mb"] == pytest.approx(sum(run.watcher_rss_at_end) / 2 ** 20, rel=0.25)
+    assert report["cpu_per_tank_sample_with_watcher_ms"] == pytest.approx(
+        1e3 * (report["cpu_s"] + report["watcher_cpu_cores"] * report["duration_s"]) / (tanks * report["duration_s"] / T_S))
+    assert len(report["load_average"]) == 2 and min(report["load_average"]) >= 0.0
     print(f"fleet of {tanks}: latency p50 {report['latency_s']['p50'] * 1e3:.1f} ms, p99 "
           f"{report['latency_s']['p99'] * 1e3:.1f} ms, CPU {report['cpu_per_tank_sample_ms']:.1f} ms per tank-sample, "
           f"RSS {report['rss_per_tank_mb']:.0f} MB per tank")

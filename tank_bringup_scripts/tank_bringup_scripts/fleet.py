@@ -27,7 +27,9 @@ tank and sample,
 
     CPU per tank-sample [ms] = 1000 * (sum of the children's CPU time [s]) / (K * duration / T_s),
 
-and their resident memory at the end of the window RSS total and per tank [MB].
+and their resident memory at the end of the window RSS total and per tank [MB]; the same
+for this process (the watcher: its DDS threads serve 2K subscriptions), and the machine's
+1-min load average at the window's start and end.
 ``--tanks`` takes a list (``20,50,100``): one fleet after the other, and the largest K
 with 0 missed samples. ``--json FILE`` writes all of it.
 
@@ -390,6 +392,8 @@ class Fleet:
 
 def measure(args: argparse.Namespace, tanks: int, env: dict[str, str], logdir: Path, stop: dict) -> dict:
     """Start a fleet of ``tanks``, watch it over its steady window, stop it; the figures."""
+    import psutil
+
     from tank_plant.model import load_tank_parameters
 
     T_s = load_tank_parameters().T_s
@@ -411,13 +415,15 @@ def measure(args: argparse.Namespace, tanks: int, env: dict[str, str], logdir: P
         while time.monotonic() < end_warmup:
             fleet.check(stop)
             watcher.spin(min(1.0, end_warmup - time.monotonic()))
-        processes = fleet.processes()
+        processes, own = fleet.processes(), psutil.Process()
+        load_start, watcher_cpu_start = os.getloadavg()[0], cpu_seconds(own)
         cpu_start, start, wall_start = [cpu_seconds(p) for p in processes], time.time(), time.monotonic()
         while time.monotonic() < wall_start + args.duration:
             fleet.check(stop)
             watcher.spin(min(1.0, wall_start + args.duration - time.monotonic()))
         cpu_end, end, window = [cpu_seconds(p) for p in processes], time.time(), time.monotonic() - wall_start
-        rss = [p.memory_info().rss for p in processes]
+        watcher_cpu, load_end = cpu_seconds(own) - watcher_cpu_start, os.getloadavg()[0]
+        rss, watcher_rss = [p.memory_info().rss for p in processes], own.memory_info().rss
         watcher.spin(DEADLINE_FRACTION * T_s)  # the flows of the last samples of the window
         fleet.check(stop)
     finally:
@@ -447,6 +453,11 @@ def measure(args: argparse.Namespace, tanks: int, env: dict[str, str], logdir: P
         "cpu_per_tank_sample_ms": 1e3 * sum(cpu) / nominal_samples,
         "rss_total_mb": sum(rss) / MEGABYTE, "rss_per_tank_mb": sum(rss) / MEGABYTE / tanks,
         "rss_per_process_mb": [r / MEGABYTE for r in rss],
+        # the watcher's process (this one, every thread: its DDS readers of 2K topics and its
+        # judging) over the same window; the machine's 1-min load at the window's start and end
+        "watcher_cpu_cores": watcher_cpu / window, "watcher_rss_mb": watcher_rss / MEGABYTE,
+        "cpu_per_tank_sample_with_watcher_ms": 1e3 * (sum(cpu) + watcher_cpu) / nominal_samples,
+        "load_average": [load_start, load_end],
         # after the stop request: 0 = the child stopped by itself, -9 = killed (Fleet.stop)
         "stop_s": stopped, "children_exit_codes": [c.process.returncode for c in fleet.stack.children],
     }
@@ -458,7 +469,9 @@ def summary(run: dict) -> str:
     return (f"fleet of {run['tanks']} ({run['mode']}, {run['processes']} processes, {run['executor']} executor): "
             f"{run['missed_samples']} of {run['samples']} samples missed in {run['duration_s']:.0f} s; "
             f"latency p50 / p99 {latency}; CPU {run['cpu_per_tank_sample_ms']:.2f} ms per tank-sample "
-            f"({run['cpu_cores']:.2f} cores); RSS {run['rss_total_mb']:.0f} MB ({run['rss_per_tank_mb']:.1f} MB per tank)")
+            f"({run['cpu_cores']:.2f} cores, the watcher {run['watcher_cpu_cores']:.2f}); RSS {run['rss_total_mb']:.0f} MB "
+            f"({run['rss_per_tank_mb']:.1f} MB per tank, the watcher {run['watcher_rss_mb']:.0f} MB); "
+            f"load {run['load_average'][0]:.1f} -> {run['load_average'][1]:.1f}")
 
 
 def run_only(args: argparse.Namespace, tanks: int, env: dict[str, str], logdir: Path, stop: dict) -> None:
