@@ -289,6 +289,20 @@ def reception_times(times: list[float], sent: dict[float, float]) -> WithMessage
     return WithMessageInfo(received)
 
 
+def watch_qos():
+    """The watcher's subscriptions: best effort, so that the loop's reliable writers keep no
+    state for the watcher (no heartbeats, acknowledgements and repairs to it). With reliable
+    subscriptions, at K = 700 the DDS threads that served the watcher took 0.62 of a core in
+    its process and 0.36 in each child, and the machine was saturated. A message lost on its
+    way to the watcher counts as a missed sample, so the judgement stays strict."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    from tank_plant.ros.names import DATA_QOS
+
+    return QoSProfile(history=DATA_QOS.history, depth=DATA_QOS.depth, reliability=ReliabilityPolicy.BEST_EFFORT,
+                      durability=DATA_QOS.durability)
+
+
 class Watcher:
     """An rclpy node in this process (its own context and executor, the EventsExecutor: a wait
     set of 2K subscriptions rebuilt on every message and graph event would cost a core at
@@ -301,7 +315,7 @@ class Watcher:
         from rclpy.signals import SignalHandlerOptions
         from std_msgs.msg import Float64
 
-        from tank_plant.ros.names import DATA_QOS, Topics
+        from tank_plant.ros.names import Topics
 
         self.context = Context()
         rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
@@ -312,7 +326,7 @@ class Watcher:
         for tank, timing in self.timing.items():
             for topic, times in ((Topics.LEVEL, timing.levels), (Topics.INLET_FLOW, timing.flows)):
                 self.node.create_subscription(Float64, f"{namespace(tank)}/{topic}", reception_times(times, timing.sent),
-                                         DATA_QOS)
+                                              watch_qos())
 
     def spin(self, seconds: float) -> None:
         end = time.monotonic() + seconds
