@@ -14,8 +14,9 @@ process dies; SIGINT or SIGTERM here stops all of them (SIGKILL for those still 
 after STOP_TIMEOUT s plus STOP_TIME_PER_TANK s per tank of the largest child).
 
 A watcher in this process (outside the fleet) subscribes to every /tankN/level and
-/tankN/inlet_flow. Once every tank has published a flow and ``--warmup`` seconds have
-passed, it counts over ``--duration`` seconds, per tank and sample, whether the flow of
+/tankN/inlet_flow. Once every tank has published a flow, then every tank's last
+SETTLE_SAMPLES samples were on time (at most SETTLE_TIMEOUT s more: the children work off
+their start-up), and ``--warmup`` seconds have passed, it counts over ``--duration`` seconds, per tank and sample, whether the flow of
 the sample came on time: a flow received within T_s/2 after the sample's measured
 level (times of reception by the watcher's DDS reader; the sample's flow is the first one
 received after the level was published, so a flow that reached the watcher before its own
@@ -92,6 +93,10 @@ START_TYPE_DESCRIPTION_SERVICE = "start_type_description_service"
 DEADLINE_FRACTION = 0.5
 #: Levels further apart than this many sample times mean that samples in between never came.
 GAP_FACTOR = 1.5
+#: The window's warm-up begins once every tank has had this many samples in a row on time, or
+#: SETTLE_TIMEOUT wall seconds after every tank's first flow (an overloaded fleet never is).
+SETTLE_SAMPLES = 3
+SETTLE_TIMEOUT = 60.0
 #: At most this many missed samples are listed one by one in the JSON.
 MISSED_LISTED = 100
 #: How long the watcher's executor waits for a message per turn [s].
@@ -262,6 +267,21 @@ def judge_window(timing: TankTiming, start: float, end: float, T_s: float) -> Wi
     return WindowResult(len(inside) + len(never), latencies, sorted(missed), overtaken)
 
 
+def settled(timings: Iterable[TankTiming], now: float, T_s: float) -> bool:
+    """Whether every tank's last SETTLE_SAMPLES samples whose deadline has passed by ``now``
+    were on time (by :func:`judge_window`: no late flow, no level that never came). A fleet
+    works off a backlog after its start-up (its children build every node before their
+    executors spin; at K = 700 their main threads ran at 100 % for seconds after the last
+    tank's first flow), and the window measures steady running, so it waits for this."""
+    end = now - DEADLINE_FRACTION * T_s
+    start = end - SETTLE_SAMPLES * T_s
+    for timing in timings:
+        result = judge_window(timing, start, end, T_s)
+        if result.missed or result.samples < SETTLE_SAMPLES - 1:
+            return False
+    return True
+
+
 def _circumstances(timing: TankTiming, level: float, flows: list[float], i: int) -> str:
     """What a missed sample's messages did: the level's transit, that of the flow judged and
     of the flow received before it."""
@@ -423,7 +443,14 @@ def measure(args: argparse.Namespace, tanks: int, env: dict[str, str], logdir: P
                 raise TimeoutError(f"only {watcher.flowing()} of {tanks} tanks published a flow within {args.timeout} s")
             watcher.spin(WATCH_SPIN)
         startup = time.monotonic() - t0
-        print(f"fleet of {tanks}: every tank flowing after {startup:.1f} s; warm-up {args.warmup:.0f} s, "
+        settle_by, settle = time.monotonic() + SETTLE_TIMEOUT, None
+        while settle is None and time.monotonic() < settle_by:
+            fleet.check(stop)
+            watcher.spin(DEADLINE_FRACTION * T_s)
+            if settled(watcher.timing.values(), time.time(), T_s):
+                settle = time.monotonic() - t0
+        on_time = f"on time after {settle:.1f} s" if settle is not None else f"not yet on time {SETTLE_TIMEOUT:.0f} s later"
+        print(f"fleet of {tanks}: every tank flowing after {startup:.1f} s, {on_time}; warm-up {args.warmup:.0f} s, "
               f"then {args.duration:.0f} s measured", flush=True)
         end_warmup = time.monotonic() + args.warmup
         while time.monotonic() < end_warmup:
@@ -453,7 +480,7 @@ def measure(args: argparse.Namespace, tanks: int, env: dict[str, str], logdir: P
     return {
         "tanks": tanks, "processes": len(fleet.ranges), "tanks_per_process": [len(r) for r in fleet.ranges],
         "nodes": list(args.nodes), "mode": args.mode, "executor": args.executor, "sample_time_s": T_s,
-        "startup_s": startup, "warmup_s": args.warmup, "duration_s": window,
+        "startup_s": startup, "settled_s": settle, "warmup_s": args.warmup, "duration_s": window,
         "samples": samples, "missed_samples": missed,
         "missed_per_tank": {namespace(t): len(r.missed) for t, r in results.items()},
         "missed_at": [{"tank": namespace(t), "window_s": round(w, 3), "what": what}
