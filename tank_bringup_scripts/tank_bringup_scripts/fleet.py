@@ -14,11 +14,11 @@ process dies; SIGINT or SIGTERM here stops all of them (SIGKILL for those still 
 after STOP_TIMEOUT s plus STOP_TIME_PER_TANK s per tank of the largest child).
 
 A watcher in this process (outside the fleet) subscribes to every /tankN/level and
-/tankN/inlet_flow. Once every tank has published a flow, then every tank's last
-SETTLE_SAMPLES samples were on time (at most SETTLE_TIMEOUT s more: the children work off
-their start-up), and ``--warmup`` seconds have passed, it counts over ``--duration`` seconds, per tank and sample, whether the flow of
-the sample came on time: a flow received within T_s/2 after the sample's measured
-level (times of reception by the watcher's DDS reader; the sample's flow is the first one
+/tankN/inlet_flow (best effort, :func:`watch_qos`). Once every tank has published a flow,
+then every tank's last SETTLE_SAMPLES samples were on time (at most SETTLE_TIMEOUT s more:
+the children work off their start-up), and ``--warmup`` seconds have passed, it counts
+over ``--duration`` seconds, per tank and sample, whether the flow of the sample came on
+time: a flow received within T_s/2 after the sample's measured level (times of reception by the watcher's DDS reader; the sample's flow is the first one
 received after the level was published, so a flow that reached the watcher before its own
 level is on time). A sample is missed if its flow came later or not at all, or if its level
 never came (a gap in the levels). Each missed sample is listed with the transit times
@@ -311,10 +311,11 @@ def reception_times(times: list[float], sent: dict[float, float]) -> WithMessage
 
 def watch_qos():
     """The watcher's subscriptions: best effort, so that the loop's reliable writers keep no
-    state for the watcher (no heartbeats, acknowledgements and repairs to it). With reliable
-    subscriptions, at K = 700 the DDS threads that served the watcher took 0.62 of a core in
-    its process and 0.36 in each child, and the machine was saturated. A message lost on its
-    way to the watcher counts as a missed sample, so the judgement stays strict."""
+    reliability state for the watcher (no heartbeats, acknowledgements and repairs to it).
+    With reliable ones, at K = 700 the DDS threads that served the watcher took 0.62 of a core
+    in its process and 0.36 in each child and saturated the machine; best effort, 0.06 cores
+    in all (docs/fleet.md). A message lost on its way to the watcher counts as a missed
+    sample, so the judgement stays strict."""
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
     from tank_plant.ros.names import DATA_QOS
