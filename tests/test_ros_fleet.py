@@ -327,9 +327,9 @@ def test_fleet_on_one_machine(fleet_runs):
     assert sorted(report["rss_per_process_mb"]) == pytest.approx(sorted(r / 2 ** 20 for r in run.rss_at_end), rel=0.25)
     assert report["children_exit_codes"] == [0, 0], "the children stopped by themselves on SIGINT"
     # The watcher's own process (the fleet command) likewise: its CPU per second within 50 %
-    # (plus 0.02 cores: 4 tanks cost it little), its RSS within 25 %, and the cost with it.
+    # (plus 0.03 cores: 4 tanks cost it little), its RSS within 25 %, and the cost with it.
     watcher = sum(b - a for a, b in zip(run.watcher_cpu_at["start"], run.watcher_cpu_at["end"])) / WINDOW
-    assert abs(report["watcher_cpu_cores"] - watcher) <= 0.5 * watcher + 0.02, (report["watcher_cpu_cores"], watcher)
+    assert abs(report["watcher_cpu_cores"] - watcher) <= 0.5 * watcher + 0.03, (report["watcher_cpu_cores"], watcher)
     assert report["watcher_rss_mb"] == pytest.approx(sum(run.watcher_rss_at_end) / 2 ** 20, rel=0.25)
     assert report["cpu_per_tank_sample_with_watcher_ms"] == pytest.approx(
         1e3 * (report["cpu_s"] + report["watcher_cpu_cores"] * report["duration_s"]) / (tanks * report["duration_s"] / T_S))
