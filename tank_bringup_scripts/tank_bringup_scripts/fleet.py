@@ -14,10 +14,11 @@ process dies; SIGINT or SIGTERM here stops all of them (SIGKILL for those still 
 after STOP_TIMEOUT s plus STOP_TIME_PER_TANK s per tank of the largest child).
 
 A watcher in this process (outside the fleet) subscribes to every /tankN/level and
-/tankN/inlet_flow. Once every tank has published a flow and ``--warmup`` seconds have
-passed, it counts over ``--duration`` seconds, per tank and sample, whether the flow of
-the sample came on time: a flow received within T_s/2 after the sample's measured
-level (times of reception by the watcher's DDS reader; the sample's flow is the first one
+/tankN/inlet_flow (best effort, :func:`watch_qos`). Once every tank has published a flow,
+then every tank's last SETTLE_SAMPLES samples were on time (at most SETTLE_TIMEOUT s more:
+the children work off their start-up), and ``--warmup`` seconds have passed, it counts
+over ``--duration`` seconds, per tank and sample, whether the flow of the sample came on
+time: a flow received within T_s/2 after the sample's measured level (times of reception by the watcher's DDS reader; the sample's flow is the first one
 received after the level was published, so a flow that reached the watcher before its own
 level is on time). A sample is missed if its flow came later or not at all, or if its level
 never came (a gap in the levels). Each missed sample is listed with the transit times
@@ -27,7 +28,9 @@ tank and sample,
 
     CPU per tank-sample [ms] = 1000 * (sum of the children's CPU time [s]) / (K * duration / T_s),
 
-and their resident memory at the end of the window RSS total and per tank [MB].
+and their resident memory at the end of the window RSS total and per tank [MB]; the same
+for this process (the watcher: its DDS threads serve 2K subscriptions), and the machine's
+1-min load average at the window's start and end.
 ``--tanks`` takes a list (``20,50,100``): one fleet after the other, and the largest K
 with 0 missed samples. ``--json FILE`` writes all of it.
 
@@ -90,6 +93,10 @@ START_TYPE_DESCRIPTION_SERVICE = "start_type_description_service"
 DEADLINE_FRACTION = 0.5
 #: Levels further apart than this many sample times mean that samples in between never came.
 GAP_FACTOR = 1.5
+#: The window's warm-up begins once every tank has had this many samples in a row on time, or
+#: SETTLE_TIMEOUT wall seconds after every tank's first flow (an overloaded fleet never is).
+SETTLE_SAMPLES = 3
+SETTLE_TIMEOUT = 60.0
 #: At most this many missed samples are listed one by one in the JSON.
 MISSED_LISTED = 100
 #: How long the watcher's executor waits for a message per turn [s].
@@ -260,6 +267,21 @@ def judge_window(timing: TankTiming, start: float, end: float, T_s: float) -> Wi
     return WindowResult(len(inside) + len(never), latencies, sorted(missed), overtaken)
 
 
+def settled(timings: Iterable[TankTiming], now: float, T_s: float) -> bool:
+    """Whether every tank's last SETTLE_SAMPLES samples whose deadline has passed by ``now``
+    were on time (by :func:`judge_window`: no late flow, no level that never came). A fleet
+    works off a backlog after its start-up (its children build every node before their
+    executors spin; at K = 700 their main threads ran at 100 % for seconds after the last
+    tank's first flow), and the window measures steady running, so it waits for this."""
+    end = now - DEADLINE_FRACTION * T_s
+    start = end - SETTLE_SAMPLES * T_s
+    for timing in timings:
+        result = judge_window(timing, start, end, T_s)
+        if result.missed or result.samples < SETTLE_SAMPLES - 1:
+            return False
+    return True
+
+
 def _circumstances(timing: TankTiming, level: float, flows: list[float], i: int) -> str:
     """What a missed sample's messages did: the level's transit, that of the flow judged and
     of the flow received before it."""
@@ -287,6 +309,21 @@ def reception_times(times: list[float], sent: dict[float, float]) -> WithMessage
     return WithMessageInfo(received)
 
 
+def watch_qos():
+    """The watcher's subscriptions: best effort, so that the loop's reliable writers keep no
+    reliability state for the watcher (no heartbeats, acknowledgements and repairs to it).
+    With reliable ones, at K = 700 the DDS threads that served the watcher took 0.62 of a core
+    in its process and 0.36 in each child and saturated the machine; best effort, 0.06 cores
+    in all (docs/fleet.md). A message lost on its way to the watcher counts as a missed
+    sample, so the judgement stays strict."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    from tank_plant.ros.names import DATA_QOS
+
+    return QoSProfile(history=DATA_QOS.history, depth=DATA_QOS.depth, reliability=ReliabilityPolicy.BEST_EFFORT,
+                      durability=DATA_QOS.durability)
+
+
 class Watcher:
     """An rclpy node in this process (its own context and executor, the EventsExecutor: a wait
     set of 2K subscriptions rebuilt on every message and graph event would cost a core at
@@ -299,7 +336,7 @@ class Watcher:
         from rclpy.signals import SignalHandlerOptions
         from std_msgs.msg import Float64
 
-        from tank_plant.ros.names import DATA_QOS, Topics
+        from tank_plant.ros.names import Topics
 
         self.context = Context()
         rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
@@ -310,7 +347,7 @@ class Watcher:
         for tank, timing in self.timing.items():
             for topic, times in ((Topics.LEVEL, timing.levels), (Topics.INLET_FLOW, timing.flows)):
                 self.node.create_subscription(Float64, f"{namespace(tank)}/{topic}", reception_times(times, timing.sent),
-                                         DATA_QOS)
+                                              watch_qos())
 
     def spin(self, seconds: float) -> None:
         end = time.monotonic() + seconds
@@ -390,6 +427,8 @@ class Fleet:
 
 def measure(args: argparse.Namespace, tanks: int, env: dict[str, str], logdir: Path, stop: dict) -> dict:
     """Start a fleet of ``tanks``, watch it over its steady window, stop it; the figures."""
+    import psutil
+
     from tank_plant.model import load_tank_parameters
 
     T_s = load_tank_parameters().T_s
@@ -405,19 +444,28 @@ def measure(args: argparse.Namespace, tanks: int, env: dict[str, str], logdir: P
                 raise TimeoutError(f"only {watcher.flowing()} of {tanks} tanks published a flow within {args.timeout} s")
             watcher.spin(WATCH_SPIN)
         startup = time.monotonic() - t0
-        print(f"fleet of {tanks}: every tank flowing after {startup:.1f} s; warm-up {args.warmup:.0f} s, "
+        settle_by, settle = time.monotonic() + SETTLE_TIMEOUT, None
+        while settle is None and time.monotonic() < settle_by:
+            fleet.check(stop)
+            watcher.spin(DEADLINE_FRACTION * T_s)
+            if settled(watcher.timing.values(), time.time(), T_s):
+                settle = time.monotonic() - t0
+        on_time = f"on time after {settle:.1f} s" if settle is not None else f"not yet on time {SETTLE_TIMEOUT:.0f} s later"
+        print(f"fleet of {tanks}: every tank flowing after {startup:.1f} s, {on_time}; warm-up {args.warmup:.0f} s, "
               f"then {args.duration:.0f} s measured", flush=True)
         end_warmup = time.monotonic() + args.warmup
         while time.monotonic() < end_warmup:
             fleet.check(stop)
             watcher.spin(min(1.0, end_warmup - time.monotonic()))
-        processes = fleet.processes()
+        processes, own = fleet.processes(), psutil.Process()
+        load_start, watcher_cpu_start = os.getloadavg()[0], cpu_seconds(own)
         cpu_start, start, wall_start = [cpu_seconds(p) for p in processes], time.time(), time.monotonic()
         while time.monotonic() < wall_start + args.duration:
             fleet.check(stop)
             watcher.spin(min(1.0, wall_start + args.duration - time.monotonic()))
         cpu_end, end, window = [cpu_seconds(p) for p in processes], time.time(), time.monotonic() - wall_start
-        rss = [p.memory_info().rss for p in processes]
+        watcher_cpu, load_end = cpu_seconds(own) - watcher_cpu_start, os.getloadavg()[0]
+        rss, watcher_rss = [p.memory_info().rss for p in processes], own.memory_info().rss
         watcher.spin(DEADLINE_FRACTION * T_s)  # the flows of the last samples of the window
         fleet.check(stop)
     finally:
@@ -433,7 +481,7 @@ def measure(args: argparse.Namespace, tanks: int, env: dict[str, str], logdir: P
     return {
         "tanks": tanks, "processes": len(fleet.ranges), "tanks_per_process": [len(r) for r in fleet.ranges],
         "nodes": list(args.nodes), "mode": args.mode, "executor": args.executor, "sample_time_s": T_s,
-        "startup_s": startup, "warmup_s": args.warmup, "duration_s": window,
+        "startup_s": startup, "settled_s": settle, "warmup_s": args.warmup, "duration_s": window,
         "samples": samples, "missed_samples": missed,
         "missed_per_tank": {namespace(t): len(r.missed) for t, r in results.items()},
         "missed_at": [{"tank": namespace(t), "window_s": round(w, 3), "what": what}
@@ -447,6 +495,11 @@ def measure(args: argparse.Namespace, tanks: int, env: dict[str, str], logdir: P
         "cpu_per_tank_sample_ms": 1e3 * sum(cpu) / nominal_samples,
         "rss_total_mb": sum(rss) / MEGABYTE, "rss_per_tank_mb": sum(rss) / MEGABYTE / tanks,
         "rss_per_process_mb": [r / MEGABYTE for r in rss],
+        # the watcher's process (this one, every thread: its DDS readers of 2K topics and its
+        # judging) over the same window; the machine's 1-min load at the window's start and end
+        "watcher_cpu_cores": watcher_cpu / window, "watcher_rss_mb": watcher_rss / MEGABYTE,
+        "cpu_per_tank_sample_with_watcher_ms": 1e3 * (sum(cpu) + watcher_cpu) / nominal_samples,
+        "load_average": [load_start, load_end],
         # after the stop request: 0 = the child stopped by itself, -9 = killed (Fleet.stop)
         "stop_s": stopped, "children_exit_codes": [c.process.returncode for c in fleet.stack.children],
     }
@@ -458,7 +511,9 @@ def summary(run: dict) -> str:
     return (f"fleet of {run['tanks']} ({run['mode']}, {run['processes']} processes, {run['executor']} executor): "
             f"{run['missed_samples']} of {run['samples']} samples missed in {run['duration_s']:.0f} s; "
             f"latency p50 / p99 {latency}; CPU {run['cpu_per_tank_sample_ms']:.2f} ms per tank-sample "
-            f"({run['cpu_cores']:.2f} cores); RSS {run['rss_total_mb']:.0f} MB ({run['rss_per_tank_mb']:.1f} MB per tank)")
+            f"({run['cpu_cores']:.2f} cores, the watcher {run['watcher_cpu_cores']:.2f}); RSS {run['rss_total_mb']:.0f} MB "
+            f"({run['rss_per_tank_mb']:.1f} MB per tank, the watcher {run['watcher_rss_mb']:.0f} MB); "
+            f"load {run['load_average'][0]:.1f} -> {run['load_average'][1]:.1f}")
 
 
 def run_only(args: argparse.Namespace, tanks: int, env: dict[str, str], logdir: Path, stop: dict) -> None:
