@@ -4,11 +4,13 @@ same run (the stack keeps running, the server and the clients come in the second
 the live process's CPU at T_s = 2 s for one tank and for the 100-tank fleet."""
 from __future__ import annotations
 
+import argparse
 import json
+import os
+import signal
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -19,9 +21,13 @@ from bench.ros_bench import (
     _start, _stop,
 )
 from tank_bringup_scripts.latency import judge_latencies
+from tank_bringup_scripts.live import EXECUTOR
+from tank_plant.ros.runner import EXECUTORS
 
-#: Wall seconds of each latency window (without, then with the server and its clients).
-WINDOW = 40.0
+#: Wall seconds of each latency window, and how many times a run goes through its windows.
+WINDOW, REPEAT = 30.0, 3
+#: The key of a window's raw samples, until they are pooled.
+HOPS = "_samples"
 CLIENTS = 3
 #: Wall seconds over which the live process's CPU is taken, after its warm-up.
 CPU_WINDOW = 60.0
@@ -32,52 +38,78 @@ LATENCY_EXTRA_TARGET = 0.5e-3
 DOMAIN = DOMAIN_BASE + 20
 
 
-class Clients:
-    """``n`` WebSocket clients, each subscribed to every channel and reading everything."""
+#: The states of the live bench's latency windows: the live server's scheduling policy and
+#: executor (None: not running) and its clients' policy (None: not running). ``with`` is the
+#: server as ``run --live`` starts it (SCHED_IDLE, the EventsExecutor: see
+#: :mod:`tank_bringup_scripts.live`) with the clients, which stand for the operators' machines,
+#: idle too; ``old`` is the server as it was before it yielded (the loop's policy, the
+#: SingleThreadedExecutor), clients likewise; the others take one change at a time.
+STATES = {"without": (None, None), "old": (("normal", "single"), "normal"), "server": (("idle", "events"), None),
+          "with": (("idle", "events"), "idle"), "with-clients-normal": (("idle", "events"), "normal"),
+          "events-normal": (("normal", "events"), "normal"), "single-idle": (("idle", "single"), "normal")}
+POLICIES = {"idle": os.SCHED_IDLE, "normal": os.SCHED_OTHER}
+#: The windows of ``make bench``: the issue's comparison, in the same run.
+DEFAULT_WINDOWS = ("without", "with")
+PORT = 18765
 
-    def __init__(self, url: str, n: int) -> None:
-        from websockets.sync.client import connect
 
-        self.counts = [0] * n
-        self.sockets = []
-        deadline = time.monotonic() + 60.0
-        for _ in range(n):
-            while True:
-                try:
-                    self.sockets.append(connect(url, subprotocols=["foxglove.sdk.v1"], max_size=None))
-                    break
-                except OSError:
-                    if time.monotonic() > deadline:
-                        raise
-                    time.sleep(0.1)
-        self.threads = [threading.Thread(target=self._read, args=(i,), daemon=True) for i in range(n)]
-        for t in self.threads:
-            t.start()
-
-    def _read(self, i: int) -> None:
-        ws = self.sockets[i]
+def set_policy(pid: int, policy: str) -> None:
+    """Every thread of process ``pid`` to ``policy`` (a key of :data:`POLICIES`)."""
+    for tid in os.listdir(f"/proc/{pid}/task"):
         try:
-            for frame in ws:
-                if isinstance(frame, str):
-                    message = json.loads(frame)
-                    if message["op"] == "advertise":
-                        ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-                            {"id": c["id"], "channelId": c["id"]} for c in message["channels"]]}))
-                else:
-                    self.counts[i] += 1
-        except Exception:  # noqa: BLE001 - the socket closed
+            os.sched_setscheduler(int(tid), POLICIES[policy], os.sched_param(0))
+        except ProcessLookupError:  # a thread that ended meanwhile
             pass
 
-    def close(self) -> None:
-        for ws in self.sockets:
-            ws.close()
+
+def policies(pid: int) -> set[int]:
+    """The scheduling policies of the threads of process ``pid``."""
+    out = set()
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            out.add(os.sched_getscheduler(int(tid)))
+        except ProcessLookupError:
+            pass
+    return out
 
 
-def _live(env: dict, work: Path, port: int, namespaces: list[str], params: list[str], name: str) -> subprocess.Popen:
-    """The live node (``--namespace NAMESPACES --port PORT``) as ``python -m`` child, its log ``work/NAME.log``."""
+class ClientsProcess:
+    """:mod:`bench.live_clients` as a child process: ``n`` clients of ``url``."""
+
+    def __init__(self, env: dict, url: str, n: int) -> None:
+        self.process = subprocess.Popen([sys.executable, "-m", "bench.live_clients", url, str(n)], env=env,
+                                        stdout=subprocess.PIPE, text=True, start_new_session=True)
+        line = self.process.stdout.readline()
+        if not line.startswith('{"connected"'):
+            raise RuntimeError(f"the bench's clients did not connect to {url}: {line!r}")
+
+    def counts(self) -> list[int]:
+        """The messages each client got so far."""
+        self.process.send_signal(signal.SIGUSR1)
+        return json.loads(self.process.stdout.readline())["counts"]
+
+    def stop(self) -> list[int]:
+        """Stop the clients; the messages each got."""
+        self.process.send_signal(signal.SIGINT)
+        out, _ = self.process.communicate(timeout=10.0)
+        return json.loads(out.strip().splitlines()[-1])["counts"]
+
+
+def _live(env: dict, work: Path, port: int, namespaces: list[str], params: list[str], name: str,
+          executor: str = EXECUTOR) -> subprocess.Popen:
+    """The live node (``--namespace NAMESPACES --port PORT --executor EXECUTOR``) as ``python -m`` child, its
+    log ``work/NAME.log``."""
     return subprocess.Popen([sys.executable, "-m", "tank_bringup_scripts.live", "--namespace", *namespaces, "--port",
-                             str(port), "--ros-args", *params], env=env, stdout=open(work / f"{name}.log", "w"),
-                            stderr=subprocess.STDOUT, start_new_session=True)
+                             str(port), "--executor", executor, "--ros-args", *params], env=env,
+                            stdout=open(work / f"{name}.log", "w"), stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def _wait_ready(live: subprocess.Popen, log: Path, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while "live ready" not in log.read_text():
+        if live.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError(f"the live server did not start: {log.read_text()[-2000:]}")
+        time.sleep(0.1)
 
 
 def _cpu(process: psutil.Process, seconds: float) -> float:
@@ -88,110 +120,258 @@ def _cpu(process: psutil.Process, seconds: float) -> float:
     return 100.0 * ((after.user + after.system) - (before.user + before.system)) / wall
 
 
-def latency_with_and_without(work: Path) -> dict:
+def _cpu_seconds(pids: dict[str, int]) -> dict[str, float]:
+    out = {}
+    for name, pid in pids.items():
+        times = psutil.Process(pid).cpu_times()
+        out[name] = times.user + times.system + times.children_user + times.children_system
+    return out
+
+
+class HopObserver(Observer):
+    """The bench's observer, with the estimator's publication of each estimate too (the hop
+    level -> estimate -> flow)."""
+
+    def __init__(self, domain: int) -> None:
+        super().__init__(domain, ["/tank"])
+        from sensor_msgs.msg import JointState
+
+        from tank_plant.ros.delivery import WithMessageInfo
+        from tank_plant.ros.names import DATA_QOS
+
+        self.published["/tank"]["state_estimate"] = []
+        self.arrivals["/tank"]["state_estimate"] = []
+
+        def record(_msg, message_info) -> None:
+            self.arrivals["/tank"]["state_estimate"].append(time.time())
+            self.published["/tank"]["state_estimate"].append(message_info["source_timestamp"] / 1e9)
+
+        self.node.create_subscription(JointState, "/tank/state_estimate", WithMessageInfo(record), DATA_QOS)
+
+
+def _window(observer: HopObserver, pids: dict[str, int], seconds: float) -> dict:
+    """One latency window: the loop's latency (level -> flow, by the DDS source timestamps), its
+    two hops (level -> the estimator's estimate -> the controller's flow), each process's CPU."""
+    load = os.getloadavg()[0]
+    observer.clear()
+    cpu_before, busy_before, start = _cpu_seconds(pids), psutil.cpu_times(), time.monotonic()
+    observer.spin_for(seconds)
+    cpu_after, busy_after, wall = _cpu_seconds(pids), psutil.cpu_times(), time.monotonic() - start
+    end = time.time()
+    observer.spin_for(LATENCY_SAMPLE_TIME)  # the flow of the last level
+    published = observer.published["/tank"]
+    levels = [t for t in published["level"] if t <= end]
+    deadline = LATENCY_SAMPLE_TIME / 2
+    latencies, missed = judge_latencies(levels, published["inlet_flow"], deadline, deadline)
+    to_estimate, _ = judge_latencies(levels, published["state_estimate"], deadline, deadline)
+    estimates = [t for t in published["state_estimate"] if t <= end]
+    to_flow, _ = judge_latencies(estimates, published["inlet_flow"], deadline, deadline)
+    idle = lambda t: t.idle + t.iowait  # noqa: E731
+    machine = 100.0 * (1.0 - (idle(busy_after) - idle(busy_before)) /
+                       (sum(busy_after) - sum(busy_before)))
+    return {"samples": len(levels), "missed": len(missed), "latency_s": _distribution(latencies),
+            "level_to_estimate_s": _distribution(to_estimate), "estimate_to_flow_s": _distribution(to_flow),
+            "cpu_percent": {n: 100.0 * (cpu_after[n] - cpu_before[n]) / wall for n in pids},
+            "machine_busy_percent": machine, "load_before": load,
+            HOPS: {"latency_s": latencies, "level_to_estimate_s": to_estimate, "estimate_to_flow_s": to_flow}}
+
+
+def _pooled(windows: list[dict]) -> dict:
+    """Per state: the distributions over all its windows' samples (the raw samples leave the windows)."""
+    raw: dict[str, dict[str, list[float]]] = {}
+    for w in windows:
+        for key, values in w.pop(HOPS).items():
+            raw.setdefault(w["state"], {}).setdefault(key, []).extend(values)
+    return {state: {key: _distribution(values) for key, values in hops.items()} for state, hops in raw.items()}
+
+
+def latency_windows(work: Path, windows: tuple[str, ...] = DEFAULT_WINDOWS, seconds: float = WINDOW,
+                    repeat: int = REPEAT) -> dict:
+    """The loop at T_s = LATENCY_SAMPLE_TIME in real time, one stack through ``windows`` (keys of
+    :data:`STATES`, in order) ``repeat`` times over, interleaved so that a drift of the machine's
+    load falls on every state alike: the server and the clients start when a window needs them,
+    stop when one no longer does, and get their window's scheduling policy. Each state's
+    distributions are pooled over its windows (``pooled``); ``extra_p99_s`` compares those."""
     env = _env(DOMAIN)
     params = ["--params-file", str(_params_file(work, LATENCY_SAMPLE_TIME))]
-    observer = Observer(DOMAIN, ["/tank"])
+    observer = HopObserver(DOMAIN)
     processes = {name: _start(module, params, env, work / f"{name}.log") for name, module in NODE_MODULES.items()}
-    live = clients = None
-    windows = {}
+    live = clients = live_executor = None
+    out = {"sample_time_s": LATENCY_SAMPLE_TIME, "window_s": seconds, "windows": [], "client_messages": []}
     try:
         observer.spin_for(5.0)
-        for label in ("without", "with"):
-            if label == "with":
-                live = _live(env, work, 18765, ["/tank"], params, "live")
-                clients = Clients("ws://127.0.0.1:18765", CLIENTS)
-                observer.spin_for(3.0)
-            observer.clear()
-            observer.spin_for(WINDOW)
-            end = time.time()
-            observer.spin_for(LATENCY_SAMPLE_TIME)
-            published = observer.published["/tank"]
-            levels = [t for t in published["level"] if t <= end]
-            deadline = LATENCY_SAMPLE_TIME / 2
-            latencies, missed = judge_latencies(levels, published["inlet_flow"], deadline, deadline)
-            windows[label] = {"samples": len(levels), "missed": len(missed), "latency_s": _distribution(latencies)}
-        windows["client_messages"] = list(clients.counts)
+        for label in windows * repeat:
+            live_state, clients_policy = STATES[label]
+            live_policy, executor = live_state or (None, None)
+            if clients is not None and (clients_policy is None or executor != live_executor):
+                out["client_messages"].append(clients.stop())
+                clients = None
+            if live is not None and executor != live_executor:
+                _stop([live])
+                live = None
+            if live is None and executor is not None:
+                live = _live(env, work, PORT, ["/tank"], params, "live", executor)
+                _wait_ready(live, work / "live.log")
+            live_executor = executor
+            if clients is None and clients_policy is not None:
+                clients = ClientsProcess(env, f"ws://127.0.0.1:{PORT}", CLIENTS)
+            if live is not None:
+                set_policy(live.pid, live_policy)
+            if clients is not None:
+                set_policy(clients.process.pid, clients_policy)
+            observer.spin_for(3.0)
+            pids = {name: p.pid for name, p in processes.items()} | {"bench": os.getpid()}
+            pids |= {"live": live.pid} if live is not None else {}
+            pids |= {"clients": clients.process.pid} if clients is not None else {}
+            out["windows"].append({"state": label, **_window(observer, pids, seconds)})
+        if clients is not None:
+            out["client_messages"].append(clients.stop())
+            clients = None
     finally:
         if clients is not None:
-            clients.close()
+            clients.process.kill()
+            clients.process.wait()
         _stop([*processes.values(), *([live] if live is not None else [])])
         observer.close()
-    windows["sample_time_s"] = LATENCY_SAMPLE_TIME
-    windows["extra_p99_s"] = windows["with"]["latency_s"]["p99"] - windows["without"]["latency_s"]["p99"]
-    return windows
+    out["pooled"] = _pooled(out["windows"])
+    p99 = {state: hops["latency_s"]["p99"] for state, hops in out["pooled"].items()}
+    if "without" in p99:
+        out["extra_p99_s"] = {k: v - p99["without"] for k, v in p99.items() if k != "without"}
+    return out
 
 
 def cpu_one_tank(work: Path) -> dict:
-    """The live process's CPU with one tank at T_s = 2 s and three clients."""
+    """The live process's CPU with one tank at T_s = 2 s and three clients (idle, as in ``with``)."""
     env = _env(DOMAIN + 1)
     params = ["--params-file", str(_params_file(work, 2.0))]
     processes = {name: _start(module, params, env, work / f"cpu_{name}.log") for name, module in NODE_MODULES.items()}
-    live = _live(env, work, 18767, ["/tank"], params, "cpu_live")
-    clients = None
+    live = _live(env, work, PORT + 2, ["/tank"], params, "cpu_live")
+    clients = counts = None
     try:
-        clients = Clients("ws://127.0.0.1:18767", CLIENTS)
+        _wait_ready(live, work / "cpu_live.log")
+        clients = ClientsProcess(env, f"ws://127.0.0.1:{PORT + 2}", CLIENTS)
+        set_policy(clients.process.pid, "idle")
         time.sleep(CPU_WARMUP)
         cpu = _cpu(psutil.Process(live.pid), CPU_WINDOW)
+        counts, clients = clients.stop(), None
     finally:
         if clients is not None:
-            clients.close()
+            clients.process.kill()
         _stop([*processes.values(), live])
-    return {"tanks": 1, "sample_time_s": 2.0, "clients": CLIENTS, "cpu_percent": cpu,
-            "client_messages": list(clients.counts)}
+    return {"tanks": 1, "sample_time_s": 2.0, "clients": CLIENTS, "cpu_percent": cpu, "client_messages": counts}
 
 
-def cpu_fleet(work: Path, tanks: int = FLEET_RSS_TANKS) -> dict:
-    """The live process's CPU with the fleet's ``tanks`` tanks in real time (T_s = 2 s), three clients."""
+def cpu_fleet(work: Path, tanks: int = FLEET_RSS_TANKS, executors: tuple[str, ...] = (EXECUTOR,)) -> dict:
+    """The live process's CPU with the fleet's ``tanks`` tanks in real time (T_s = 2 s), three
+    clients (idle, as in ``with``), for each of ``executors`` in turn: the fleet runs without its
+    own ``--live`` and the live node is started as ``fleet --live`` starts it, with every tank's
+    namespace, plus ``--executor``."""
     env = _env(DOMAIN + 2)
     fleet = subprocess.Popen([sys.executable, "-m", "tank_bringup_scripts.fleet", "--tanks", str(tanks), "--no-watch",
-                              "--live", "18769", "--domain-id", str(DOMAIN + 2)], env=env,
+                              "--domain-id", str(DOMAIN + 2)], env=env,
                              stdout=open(work / "fleet.log", "w"), stderr=subprocess.STDOUT, start_new_session=True)
-    clients = None
+    namespaces = [f"/tank{i}" for i in range(1, tanks + 1)]
+    out = {"tanks": tanks, "sample_time_s": 2.0, "clients": CLIENTS, "executors": {}}
+    live = clients = None
     try:
-        clients = Clients("ws://127.0.0.1:18769", CLIENTS)
-        deadline = time.monotonic() + FLEET_STARTUP
-        while min(clients.counts) < tanks * 10 and time.monotonic() < deadline:  # every tank's samples flowing
-            time.sleep(1.0)
-        time.sleep(CPU_WARMUP)
-        live = next(p for p in psutil.Process(fleet.pid).children(recursive=True)
-                    if "tank_bringup_scripts.live" in " ".join(p.cmdline()))
-        cpu = _cpu(live, CPU_WINDOW)
-        rss = live.memory_info().rss / 2**20
+        for executor in executors:
+            live = _live(env, work, PORT + 4, namespaces, [], f"fleet_live_{executor}", executor)
+            _wait_ready(live, work / f"fleet_live_{executor}.log", FLEET_STARTUP)
+            clients = ClientsProcess(env, f"ws://127.0.0.1:{PORT + 4}", CLIENTS)
+            set_policy(clients.process.pid, "idle")
+            deadline = time.monotonic() + FLEET_STARTUP
+            while min(clients.counts()) < tanks * 10 and time.monotonic() < deadline:  # every tank's samples flowing
+                time.sleep(1.0)
+            time.sleep(CPU_WARMUP)
+            process = psutil.Process(live.pid)
+            cpu = _cpu(process, CPU_WINDOW)
+            out["executors"][executor] = {"cpu_percent": cpu, "rss_mb": process.memory_info().rss / 2**20,
+                                          "client_messages": clients.stop()}
+            clients = None
+            _stop([live])
+            live = None
     finally:
         if clients is not None:
-            clients.close()
-        _stop([fleet])
-    return {"tanks": tanks, "sample_time_s": 2.0, "clients": CLIENTS, "cpu_percent": cpu, "rss_mb": rss}
+            clients.process.kill()
+        _stop([fleet, *([live] if live is not None else [])])
+    out["cpu_percent"] = out["executors"][executors[0]]["cpu_percent"]
+    return out
 
 
-def run(results: dict | None = None, fleet_tanks: int = FLEET_RSS_TANKS) -> dict:
+def run(results: dict | None = None, fleet_tanks: int = FLEET_RSS_TANKS, windows: tuple[str, ...] = DEFAULT_WINDOWS,
+        parts: tuple[str, ...] = ("latency", "cpu_one_tank", "cpu_fleet"), runs: int = 1,
+        fleet_executors: tuple[str, ...] = (EXECUTOR,), repeat: int = REPEAT, seconds: float = WINDOW) -> dict:
+    section = {}
     with tempfile.TemporaryDirectory(prefix="tank_live_bench_") as tmp:
         work = Path(tmp)
-        section = {"latency": latency_with_and_without(work), "cpu_one_tank": cpu_one_tank(work),
-                   "cpu_fleet": cpu_fleet(work, fleet_tanks)}
+        if "latency" in parts:
+            section["latency_runs"] = [latency_windows(work, windows, seconds, repeat) for _ in range(runs)]
+        if "cpu_one_tank" in parts:
+            section["cpu_one_tank"] = cpu_one_tank(work)
+        if "cpu_fleet" in parts:
+            section["cpu_fleet"] = cpu_fleet(work, fleet_tanks, fleet_executors)
     if results is not None:
         results["live"] = section
     return section
 
 
 def markdown_lines(live: dict) -> list[str]:
-    lat = live["latency"]
     ms = lambda d: f"{d['median'] * 1e3:.2f} / {d['p99'] * 1e3:.2f} / {d['max'] * 1e3:.2f}"  # noqa: E731
-    return ["## Live server", "",
-            f"Real time, T_s = {lat['sample_time_s']} s, {WINDOW:g} s windows in the same run; the server and "
-            f"{CLIENTS} clients (each subscribed to every channel) attached in the second:", "",
-            "| window | samples | missed | latency median / p99 / max [ms] |", "|---|---|---|---|",
-            *(f"| {k} the server | {lat[k]['samples']} | {lat[k]['missed']} | {ms(lat[k]['latency_s'])} |"
-              for k in ("without", "with")), "",
-            f"p99 with - without: {lat['extra_p99_s'] * 1e3:+.2f} ms (target <= {LATENCY_EXTRA_TARGET * 1e3:g} ms).", "",
-            "| live process CPU, T_s = 2 s, 3 clients | % of one core |", "|---|---|",
-            f"| 1 tank | {live['cpu_one_tank']['cpu_percent']:.1f} |",
-            f"| {live['cpu_fleet']['tanks']} tanks (fleet) | {live['cpu_fleet']['cpu_percent']:.1f} |", ""]
+    hop = lambda d: f"{d['median'] * 1e3:.2f} / {d['p99'] * 1e3:.2f}"  # noqa: E731
+    lines = ["## Live server", ""]
+    for k, lat in enumerate(live.get("latency_runs", []), 1):
+        loads = ", ".join(f"{w['load_before']:.1f}" for w in lat["windows"])
+        order = " ".join(w["state"] for w in lat["windows"])
+        lines += [f"Run {k}: real time, T_s = {lat['sample_time_s']} s, {len(lat['windows'])} windows of "
+                  f"{lat['window_s']:g} s in one run of the stack ({order}; load average before each: {loads}), "
+                  "each state pooled over its windows:", "",
+                  "| state | samples | missed | latency median / p99 / max [ms] | level -> estimate median / p99 | "
+                  "estimate -> flow median / p99 | CPU % (plant, estimator, controller, live, clients) | "
+                  "p99 - without [ms] |", "|---|---|---|---|---|---|---|---|"]
+        for state, pooled in lat["pooled"].items():
+            windows = [w for w in lat["windows"] if w["state"] == state]
+            cpu = {n: sum(w["cpu_percent"][n] for w in windows) / len(windows) for n in windows[0]["cpu_percent"]}
+            extra = lat.get("extra_p99_s", {}).get(state)
+            lines.append(f"| {state} | {sum(w['samples'] for w in windows)} | {sum(w['missed'] for w in windows)} | "
+                         f"{ms(pooled['latency_s'])} | {hop(pooled['level_to_estimate_s'])} | "
+                         f"{hop(pooled['estimate_to_flow_s'])} | "
+                         + ", ".join(f"{cpu[n]:.1f}" if n in cpu else "-" for n in
+                                     ("plant", "estimator", "controller", "live", "clients"))
+                         + f" | {'' if extra is None else f'{extra * 1e3:+.2f}'} |")
+        lines.append("")
+    if "cpu_one_tank" in live or "cpu_fleet" in live:
+        lines += ["| live process CPU, T_s = 2 s, 3 clients | % of one core |", "|---|---|"]
+        lines += [f"| 1 tank | {live['cpu_one_tank']['cpu_percent']:.1f} |"] if "cpu_one_tank" in live else []
+        fleet = live.get("cpu_fleet", {"executors": {}})
+        lines += [f"| {fleet['tanks']} tanks (fleet), {executor} executor | {e['cpu_percent']:.1f} |"
+                  for executor, e in fleet["executors"].items()]
+        lines.append("")
+    lines.append(f"Target: p99 with - without <= {LATENCY_EXTRA_TARGET * 1e3:g} ms.")
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.live_bench", description=__doc__.splitlines()[0])
+    parser.add_argument("--fleet-tanks", type=int, default=FLEET_RSS_TANKS)
+    parser.add_argument("--windows", nargs="+", choices=STATES, default=list(DEFAULT_WINDOWS),
+                        help="the latency windows of one run, in order (see STATES)")
+    parser.add_argument("--runs", type=int, default=1, help="how many runs of the stack for the latency windows")
+    parser.add_argument("--repeat", type=int, default=REPEAT, help="how many times a run goes through its windows")
+    parser.add_argument("--window", type=float, default=WINDOW, help="wall seconds of each latency window")
+    parser.add_argument("--parts", nargs="+", choices=("latency", "cpu_one_tank", "cpu_fleet"),
+                        default=["latency", "cpu_one_tank", "cpu_fleet"])
+    parser.add_argument("--fleet-executors", nargs="+", choices=EXECUTORS, default=[EXECUTOR],
+                        help="the live node's executors measured in turn on the fleet")
+    parser.add_argument("--json", help="also write the results to this file")
+    args = parser.parse_args(argv)
+    out = run(fleet_tanks=args.fleet_tanks, windows=tuple(args.windows), parts=tuple(args.parts), runs=args.runs,
+              fleet_executors=tuple(args.fleet_executors), repeat=args.repeat, seconds=args.window)
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2))
+    print(json.dumps(out, indent=2))
+    print("\n".join(markdown_lines(out)))
+    return 0
 
 
 if __name__ == "__main__":
-    tanks = int(sys.argv[1]) if len(sys.argv) > 1 else FLEET_RSS_TANKS
-    out = run(fleet_tanks=tanks)
-    print(json.dumps(out, indent=2))
-    print("\n".join(markdown_lines(out)))
+    raise SystemExit(main())

@@ -3,13 +3,16 @@ test itself): the channels and their ros2msg schemas are advertised; in a 200-sa
 run the values decoded with the advertised schemas equal the bag's, sample for sample; with
 ``--allow-control`` a client setpoint and a parameter take effect (seen on /diagnostics),
 without it both are refused; bad client input is refused with a status message and changes
-nothing."""
+nothing; the live process yields to the loop (SCHED_IDLE)."""
 from __future__ import annotations
 
+import contextlib
 import math
+import os
 import sys
 import time
 
+import psutil
 import pytest
 from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64
@@ -95,24 +98,30 @@ def test_lockstep_values_through_the_server_equal_the_bag(ros_env, tmp_path):
           f"{len(client.times)} time broadcasts")
 
 
-@pytest.fixture
-def controlled_run(ros_env, tmp_path):
-    """An accelerated run with the live server and --allow-control, and a client subscribed to
-    /diagnostics that has seen the controller's first samples."""
+@contextlib.contextmanager
+def accelerated_run(env, tmp_path, topics: list[str], *options: str):
+    """An accelerated run with the live server (and ``options``), and a client subscribed to
+    ``topics`` (/diagnostics among them) that has seen the controller's first samples."""
     port = free_port()
-    run = start_run(ros_env, tmp_path, port, "--clock", "accelerated", "--rate", "5", "--duration", "100000",
-                    "--allow-control")
+    run = start_run(env, tmp_path, port, "--clock", "accelerated", "--rate", "5", "--duration", "100000", *options)
     client = None
     try:
         client = FoxgloveClient(f"ws://127.0.0.1:{port}", timeout=90)
         client.wait_channels(TOPICS)
-        client.subscribe(["/diagnostics", f"{NS}/inlet_flow"])
+        client.subscribe(topics)
         wait_for(lambda: len(controller_status(client)) >= 2, 90, "two controller samples through the server")
         yield run, client, port
     finally:
         if client is not None:
             client.close()
         run.stop()
+
+
+@pytest.fixture
+def controlled_run(ros_env, tmp_path):
+    """An accelerated run with the live server and --allow-control (see :func:`accelerated_run`)."""
+    with accelerated_run(ros_env, tmp_path, ["/diagnostics", f"{NS}/inlet_flow"], "--allow-control") as started:
+        yield started
 
 
 def float64(value: float) -> bytes:
@@ -187,14 +196,7 @@ def test_control_allowed_and_bad_input_refused(controlled_run):
 
 
 def test_control_refused_without_allow_control(ros_env, tmp_path):
-    port = free_port()
-    run = start_run(ros_env, tmp_path, port, "--clock", "accelerated", "--rate", "5", "--duration", "100000")
-    client = None
-    try:
-        client = FoxgloveClient(f"ws://127.0.0.1:{port}", timeout=90)
-        client.wait_channels(TOPICS)
-        client.subscribe(["/diagnostics"])
-        wait_for(lambda: len(controller_status(client)) >= 2, 90, "two controller samples through the server")
+    with accelerated_run(ros_env, tmp_path, ["/diagnostics"]) as (_, client, _):
         (info,) = client.ops("serverInfo")
         assert not {"clientPublish", "parameters"} & set(info["capabilities"]), info
         reference = controller_status(client)[-1]["reference_m"]
@@ -209,7 +211,73 @@ def test_control_refused_without_allow_control(ros_env, tmp_path):
         wait_for(lambda: len(controller_status(client, since)) >= 3, 30, "3 more samples")
         last = controller_status(client)[-1]
         assert (last["reference_m"], last["mode"]) == (reference, "nmpc"), last
+
+
+def _thread_policies(pid: int) -> dict[int, int]:
+    """tid -> scheduling policy of every thread of process ``pid``."""
+    out = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            out[int(tid)] = os.sched_getscheduler(int(tid))
+        except ProcessLookupError:  # a thread that ended meanwhile
+            pass
+    return out
+
+
+def test_the_view_yields_to_the_loop(ros_env, tmp_path):
+    """``run --live``: every thread of the live child (rclpy's, Fast DDS's, the SDK's, counted
+    once a client is connected and subscribed) runs under SCHED_IDLE, the loop's nodes under the
+    policy the run was started with."""
+    with accelerated_run(ros_env, tmp_path, TOPICS) as (run, _, _):
+        children = {" ".join(p.cmdline()): p.pid for p in psutil.Process(run.pid).children(recursive=True)}
+        (live,) = [pid for cmd, pid in children.items() if "tank_bringup_scripts.live" in cmd]
+        (controller,) = [pid for cmd, pid in children.items() if "tank_mpc.controller_node" in cmd]
+        policies = _thread_policies(live)
+        assert len(policies) >= 5 and set(policies.values()) == {os.SCHED_IDLE}, policies
+        assert set(_thread_policies(controller).values()) == {os.sched_getscheduler(0)}
+        print(f"live: {len(policies)} threads, all SCHED_IDLE")
+
+
+#: A fleet's view: the live process bridges FLEET_TANKS tanks (11 subscriptions each), and the
+#: messages come one at a time, spread, as a fleet's samples do; its CPU per message must stay
+#: below CPU_PER_MESSAGE [s] (rclpy's SingleThreadedExecutor rebuilt its wait set of every
+#: subscription at each one: tens of ms a message here; the EventsExecutor: about 0.1 ms).
+FLEET_TANKS, FLEET_MESSAGES, FLEET_RATE, CPU_PER_MESSAGE = 100, 200, 50.0, 1e-3
+
+
+def test_a_fleet_view_costs_little_cpu_per_message(ros_env, tmp_path):
+    port = free_port()
+    namespaces = [f"/tank{i}" for i in range(1, FLEET_TANKS + 1)]
+    live = NodeProcess([sys.executable, "-m", "tank_bringup_scripts.live", "--namespace", *namespaces, "--port",
+                        str(port)], ros_env, tmp_path / "live.log")
+    probe = client = None
+    try:
+        client = FoxgloveClient(f"ws://127.0.0.1:{port}", timeout=90)
+        topics = [f"{ns}/level" for ns in namespaces[::10]]
+        client.wait_channels(topics, timeout=60)
+        client.subscribe(topics)
+        probe = Probe(ros_env)
+        publishers = [probe.publisher(topic, Float64) for topic in topics]
+        wait_for(lambda: all(p.get_subscription_count() >= 1 for p in publishers), 60, "the live node's subscriptions")
+        publishers[0].publish(Float64(data=-1.0))  # through: the client's subscription is in force
+        wait_for(lambda: client.decoded(topics[0]), 30, "a first level through the server")
+        process = psutil.Process(live.pid)
+        before = process.cpu_times()
+        for k in range(FLEET_MESSAGES):
+            publishers[k % len(publishers)].publish(Float64(data=float(k)))
+            time.sleep(1.0 / FLEET_RATE)  # the pace of a fleet's samples, not a wait for anything
+        wait_for(lambda: sum(len(client.decoded(t)) for t in topics) >= FLEET_MESSAGES + 1, 30,
+                 "every level through the server")
+        after = process.cpu_times()
+        cpu = (after.user + after.system) - (before.user + before.system)
+        assert live.alive()
     finally:
+        if probe is not None:
+            probe.close()
         if client is not None:
             client.close()
-        run.stop()
+        live.stop()
+    got = sorted(m.data for t in topics for _, m in client.decoded(t))
+    assert got == [-1.0, *map(float, range(FLEET_MESSAGES))]
+    print(f"{FLEET_TANKS} tanks bridged: {cpu / FLEET_MESSAGES * 1e3:.3f} ms of CPU per message")
+    assert cpu / FLEET_MESSAGES < CPU_PER_MESSAGE

@@ -19,11 +19,19 @@ controller's parameters through its own parameter services, so the controller's 
 decides and a rejected value comes back with its reason as a status message. Every refusal is
 also published on ``/diagnostics`` (WARN, name ``/live``). The protocol has no
 authentication of its own: the server listens on 127.0.0.1 unless TLS is given.
+
+A view must never delay control, nor cost much: the process runs under ``SCHED_IDLE`` (every
+thread: rclpy's, Fast DDS's, the SDK's), so that it gets a core only when the loop's processes
+leave one free (:func:`yield_to_the_loop`), and it spins in rclpy's EventsExecutor, which
+dispatches each message from C++, where the SingleThreadedExecutor rebuilds its wait set of every
+subscription in Python at each message (11 per tank: 0.8 ms of CPU a message for one tank,
+tens of ms for 100). bench/live_results.md has the figures.
 """
 from __future__ import annotations
 
 import argparse
 import ipaddress
+import os
 import sys
 import threading
 import time
@@ -50,7 +58,7 @@ from tank_plant.ros.names import (
     CLOCK_SUBSCRIPTION_QOS, DATA_QOS, LATCHED_QOS, STACK_TOPICS, Topics, message_class,
 )
 from tank_plant.ros.parameters import declare_tank_parameters
-from tank_plant.ros.runner import run_node
+from tank_plant.ros.runner import EXECUTORS, run_node
 
 #: The controller's parameters a client sees and sets (``NS/controller.<name>``).
 CONTROLLER_PARAMETERS = ("mode", "manual_flow", "mpc.weight_tracking", "mpc.weight_input_rate", "mpc.horizon",
@@ -62,6 +70,8 @@ MAX_REMEMBERED = 64
 FORGET_AFTER = 10.0
 #: Messages queued per client before the server drops the oldest (a client that does not read).
 BACKLOG = 1024
+#: The executor the node spins in (a key of tank_plant.ros.runner.EXECUTORS).
+EXECUTOR = "events"
 
 
 def bridged_topics(namespaces: list[str]) -> list[tuple[str, str, object]]:
@@ -301,6 +311,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="clients may publish setpoints and trajectories and set the controller's parameters")
     parser.add_argument("--tls-cert", help="PEM certificate: the server speaks wss and https")
     parser.add_argument("--tls-key", help="PEM private key of --tls-cert")
+    parser.add_argument("--executor", choices=EXECUTORS, default=EXECUTOR,
+                        help=f"rclpy executor (default {EXECUTOR}: see the module's docstring)")
     return parser
 
 
@@ -322,12 +334,25 @@ def parse_options(argv: list[str]) -> argparse.Namespace:
     return options
 
 
+def yield_to_the_loop() -> None:
+    """Every thread of this process under ``SCHED_IDLE``: the kernel runs it only on a core that
+    no other policy's task wants, and a waking loop process preempts it at once. The threads the
+    imports started (OpenBLAS's pool) are set one by one; those that rclpy, Fast DDS and the SDK
+    start later inherit it from their creator."""
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setscheduler(int(tid), os.SCHED_IDLE, os.sched_param(0))
+        except ProcessLookupError:  # a thread that ended meanwhile
+            pass
+
+
 def main(args: list[str] | None = None) -> int:
     from rclpy.utilities import remove_ros_args
 
     argv = sys.argv if args is None else args
     options = parse_options(remove_ros_args(argv)[1:])
-    return run_node(lambda: LiveNode(options), argv)
+    yield_to_the_loop()
+    return run_node(lambda: LiveNode(options), argv, default_executor=EXECUTOR)
 
 
 if __name__ == "__main__":
