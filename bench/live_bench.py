@@ -46,8 +46,12 @@ DOMAIN = DOMAIN_BASE + 20
 #: SingleThreadedExecutor), clients likewise; the others take one change at a time.
 STATES = {"without": (None, None), "old": (("normal", "single"), "normal"), "server": (("idle", "events"), None),
           "with": (("idle", "events"), "idle"), "with-clients-normal": (("idle", "events"), "normal"),
-          "events-normal": (("normal", "events"), "normal"), "single-idle": (("idle", "single"), "normal")}
-POLICIES = {"idle": os.SCHED_IDLE, "normal": os.SCHED_OTHER}
+          "events-normal": (("normal", "events"), "normal"), "single-idle": (("idle", "single"), "normal"),
+          "with-one-cpu": (("idle-last-cpu", "events"), "idle-last-cpu")}
+#: A policy's scheduling class and CPUs (None: all): ``idle-last-cpu`` keeps the view's threads
+#: off the other CPUs, so that their caches stay the loop's.
+POLICIES = {"idle": (os.SCHED_IDLE, None), "normal": (os.SCHED_OTHER, None),
+            "idle-last-cpu": (os.SCHED_IDLE, {max(os.sched_getaffinity(0))})}
 #: The windows of ``make bench``: the issue's comparison, in the same run.
 DEFAULT_WINDOWS = ("without", "with")
 PORT = 18765
@@ -55,9 +59,11 @@ PORT = 18765
 
 def set_policy(pid: int, policy: str) -> None:
     """Every thread of process ``pid`` to ``policy`` (a key of :data:`POLICIES`)."""
+    scheduler, cpus = POLICIES[policy]
     for tid in os.listdir(f"/proc/{pid}/task"):
         try:
-            os.sched_setscheduler(int(tid), POLICIES[policy], os.sched_param(0))
+            os.sched_setscheduler(int(tid), scheduler, os.sched_param(0))
+            os.sched_setaffinity(int(tid), cpus or os.sched_getaffinity(0))
         except ProcessLookupError:  # a thread that ended meanwhile
             pass
 

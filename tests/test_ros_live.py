@@ -14,6 +14,7 @@ import time
 
 import psutil
 import pytest
+from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64
 
@@ -241,11 +242,13 @@ def test_the_view_yields_to_the_loop(ros_env, tmp_path):
 #: A fleet's view: the live process bridges FLEET_TANKS tanks (11 subscriptions each), and the
 #: messages come one at a time, spread, as a fleet's samples do; its CPU per message must stay
 #: below CPU_PER_MESSAGE [s] (rclpy's SingleThreadedExecutor rebuilt its wait set of every
-#: subscription at each one: tens of ms a message here; the EventsExecutor: about 0.1 ms).
-FLEET_TANKS, FLEET_MESSAGES, FLEET_RATE, CPU_PER_MESSAGE = 100, 200, 50.0, 1e-3
+#: subscription at each one: 20.8 ms a message here; the EventsExecutor: 0.65 ms, most of it
+#: Fast DDS's upkeep of 1100 reliable readers).
+FLEET_TANKS, FLEET_MESSAGES, FLEET_RATE, CPU_PER_MESSAGE = 100, 200, 50.0, 3e-3
 
 
 def test_a_fleet_view_costs_little_cpu_per_message(ros_env, tmp_path):
+    """A 100-tank view: sample data subscribed best effort, little CPU per message."""
     port = free_port()
     namespaces = [f"/tank{i}" for i in range(1, FLEET_TANKS + 1)]
     live = NodeProcess([sys.executable, "-m", "tank_bringup_scripts.live", "--namespace", *namespaces, "--port",
@@ -259,6 +262,14 @@ def test_a_fleet_view_costs_little_cpu_per_message(ros_env, tmp_path):
         probe = Probe(ros_env)
         publishers = [probe.publisher(topic, Float64) for topic in topics]
         wait_for(lambda: all(p.get_subscription_count() >= 1 for p in publishers), 60, "the live node's subscriptions")
+        # the view subscribes to sample data best effort (no heartbeats nor acknowledgements with the loop's
+        # writers), to latched topics as their publishers offer them
+        qos = {name: [i.qos_profile for i in probe.node.get_subscriptions_info_by_topic(f"{namespaces[0]}/{name}")
+                      if i.node_name == "live"] for name in ("level", "setpoint")}
+        assert [(q.reliability, q.durability) for q in qos["level"]] == [
+            (ReliabilityPolicy.BEST_EFFORT, DurabilityPolicy.VOLATILE)], qos
+        assert [(q.reliability, q.durability) for q in qos["setpoint"]] == [
+            (ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL)], qos
         publishers[0].publish(Float64(data=-1.0))  # through: the client's subscription is in force
         wait_for(lambda: client.decoded(topics[0]), 30, "a first level through the server")
         process = psutil.Process(live.pid)

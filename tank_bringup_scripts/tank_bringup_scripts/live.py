@@ -22,7 +22,8 @@ authentication of its own: the server listens on 127.0.0.1 unless TLS is given.
 
 A view must never delay control, nor cost much: the process runs under ``SCHED_IDLE`` (every
 thread: rclpy's, Fast DDS's, the SDK's), so that it gets a core only when the loop's processes
-leave one free (:func:`yield_to_the_loop`), and it spins in rclpy's EventsExecutor, which
+leave one free (:func:`yield_to_the_loop`), it subscribes to sample data best effort
+(:data:`VIEW_QOS`), and it spins in rclpy's EventsExecutor, which
 dispatches each message from C++, where the SingleThreadedExecutor rebuilds its wait set of every
 subscription in Python at each message (11 per tank: 0.8 ms of CPU a message for one tank,
 tens of ms for 100). bench/live_results.md has the figures.
@@ -44,6 +45,7 @@ from foxglove.websocket import Capability, Parameter as FoxgloveParameter, Statu
 from rcl_interfaces.srv import GetParameters, SetParameters
 from rclpy.node import Node
 from rclpy.parameter import Parameter, parameter_value_to_python
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock as ClockMsg
 
@@ -74,6 +76,19 @@ BACKLOG = 1024
 EXECUTOR = "events"
 
 
+#: The view's subscriptions of sample data: best effort, so that the loop's writers neither keep
+#: samples for the view nor exchange heartbeats and acknowledgements with it (a starved view loses
+#: a sample, the loop loses nothing; the fleet's live process: 29.6 % of a core against 44.8 %).
+VIEW_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=DATA_QOS.depth, reliability=ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+def view_qos(offered: QoSProfile) -> QoSProfile:
+    """The view's QoS for a topic whose publishers offer ``offered``: latched topics as offered
+    (the view needs their last value), the others :data:`VIEW_QOS`."""
+    return offered if offered.durability == DurabilityPolicy.TRANSIENT_LOCAL else VIEW_QOS
+
+
 def bridged_topics(namespaces: list[str]) -> list[tuple[str, str, object]]:
     """(absolute topic, type, QoS) of everything the server bridges: each tank's topics, /diagnostics once."""
     topics = [(f"{ns}/{name}", type_name, qos) for ns in namespaces for name, type_name, qos in STACK_TOPICS
@@ -97,7 +112,8 @@ class LiveNode(Node):
             schema = foxglove.Schema(name=type_name, encoding="ros2msg", data=schema_text(type_name).encode())
             channel = foxglove.Channel(topic, schema=schema, message_encoding="cdr")
             self.channels[topic] = channel
-            self.create_subscription(message_class(type_name), topic, self._forward(channel), qos, raw=True)
+            self.create_subscription(message_class(type_name), topic, self._forward(channel), view_qos(qos),
+                                     raw=True)
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, Topics.DIAGNOSTICS, DATA_QOS)
         self.command_publishers = {}
         self.parameter_clients = {}
