@@ -22,11 +22,11 @@ authentication of its own: the server listens on 127.0.0.1 unless TLS is given.
 
 A view must never delay control, nor cost much: the process runs under ``SCHED_IDLE`` (every
 thread: rclpy's, Fast DDS's, the SDK's), so that it gets a core only when the loop's processes
-leave one free (:func:`yield_to_the_loop`), it subscribes to sample data best effort
-(:data:`VIEW_QOS`), and it spins in rclpy's EventsExecutor, which
-dispatches each message from C++, where the SingleThreadedExecutor rebuilds its wait set of every
-subscription in Python at each message (11 per tank: 0.8 ms of CPU a message for one tank,
-tens of ms for 100). bench/live_results.md has the figures.
+leave one free (:func:`yield_to_the_loop`); it subscribes to sample data best effort
+(:data:`VIEW_QOS`); and it spins in rclpy's EventsExecutor, which dispatches each message from
+C++, where the SingleThreadedExecutor rebuilds its wait set of every subscription in Python at
+each message (11 per tank: 0.8 ms of CPU a message for one tank, tens of ms for 100).
+bench/live_results.md has the figures.
 """
 from __future__ import annotations
 
@@ -352,9 +352,9 @@ def parse_options(argv: list[str]) -> argparse.Namespace:
 
 def yield_to_the_loop() -> None:
     """Every thread of this process under ``SCHED_IDLE``: the kernel runs it only on a core that
-    no other policy's task wants, and a waking loop process preempts it at once. The threads the
-    imports started (OpenBLAS's pool) are set one by one; those that rclpy, Fast DDS and the SDK
-    start later inherit it from their creator."""
+    no other policy's task wants, and a waking loop process preempts it at once. The threads that
+    exist already (the imports start some: 4 in all after them) are set one by one; those that
+    rclpy, Fast DDS and the SDK start later inherit it from their creator."""
     for tid in os.listdir("/proc/self/task"):
         try:
             os.sched_setscheduler(int(tid), os.SCHED_IDLE, os.sched_param(0))
