@@ -7,9 +7,9 @@ import time
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from lifecycle_msgs.msg import State, Transition
-from lifecycle_msgs.srv import ChangeState, GetState
 from std_msgs.msg import Float64
 
+from support.lifecycle import Lifecycle
 from support.opcua import OpcUaRig
 from support.probe import Probe
 from support.processes import wait_for
@@ -30,12 +30,8 @@ def test_bridge_lifecycle_transitions_and_invalid_ones(tmp_path, ros_env, stop_a
         probe.subscribe("/diagnostics", DiagnosticArray)
         command = probe.publisher("/tank/inlet_flow", Float64)
 
-        def state():
-            return probe.call(GetState, "/tank/plant/get_state", GetState.Request()).current_state.id
-
-        def change(transition):
-            return probe.call(ChangeState, "/tank/plant/change_state",
-                              ChangeState.Request(transition=Transition(id=transition))).success
+        life = Lifecycle(probe, "/tank/plant")
+        state, change = life.state, life.change
 
         assert state() == State.PRIMARY_STATE_UNCONFIGURED
         for invalid in (Transition.TRANSITION_ACTIVATE, Transition.TRANSITION_DEACTIVATE, Transition.TRANSITION_CLEANUP,

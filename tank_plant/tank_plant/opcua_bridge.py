@@ -26,7 +26,7 @@ from pathlib import Path
 from asyncua import ua
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.clock import Clock, ClockType
-from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from std_msgs.msg import Float64
 
 from tank_plant.estimate import finite_float
@@ -35,7 +35,7 @@ from tank_plant.opcua_link import STOPPED, LinkSettings, PlcLink, SecuritySettin
 from tank_plant.opcua_tags import REJECTIONS, Backoff, Reading, Scaling, check_reading
 from tank_plant.params import package_config, read_parameter_files
 from tank_plant.ros.diagnostics import STATUS_PERIOD, diagnostic_array, diagnostic_status
-from tank_plant.ros.lifecycle import refuse_invalid_transitions
+from tank_plant.ros.lifecycle import AUTOSTART, ManagedNode
 from tank_plant.ros.names import DATA_QOS, DEFAULT_NAMESPACE, Topics
 from tank_plant.ros.parameters import declare_parameters, declare_tank_parameters
 from tank_plant.ros.runner import run_node
@@ -71,16 +71,15 @@ BRIDGE_SPECS = [
     Setting("reconnect.max_delay", "longest wall s between reconnections", minimum=0.01, maximum=600.0,
             read_only=True),
     Setting("max_age", "a reading older than this [s] is stale; 0: not checked", minimum=0.0, read_only=True),
-    Setting("autostart", "configure and activate at start", read_only=True),
+    AUTOSTART,
 ]
 
 
-class OpcUaBridge(LifecycleNode):
+class OpcUaBridge(ManagedNode):
     """The PLC behind the plant's topics (see the module docstring)."""
 
     def __init__(self, **kwargs) -> None:
         super().__init__("plant", namespace=kwargs.pop("namespace", DEFAULT_NAMESPACE), **kwargs)
-        refuse_invalid_transitions(self)
         self.params = declare_tank_parameters(self)
         defaults = read_parameter_files([package_config("tank_plant", "opcua_bridge.yaml")])
         self.values = declare_parameters(self, BRIDGE_SPECS, defaults)
@@ -101,18 +100,10 @@ class OpcUaBridge(LifecycleNode):
                        **{f"rejected_{r}": 0 for r in REJECTIONS}}
         self._warning = ""
         self.create_timer(STATUS_PERIOD, self._on_status_timer, clock=Clock(clock_type=ClockType.STEADY_TIME))
-        if self.values["autostart"]:
-            self.trigger_configure()
-            if self.lifecycle_state() != "inactive":
-                raise ValueError("autostart: configure failed (see the log above)")
-            self.trigger_activate()
+        self.start(self.values["autostart"])
         self.get_logger().info(f"OPC UA bridge ready: {self.values['endpoint']}, T_s={self.params.T_s} s")
 
     # -- lifecycle ---------------------------------------------------------------------
-    def lifecycle_state(self) -> str:
-        """The label of the current state (unconfigured, inactive, active, finalized)."""
-        return self._state_machine.current_state[1]
-
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         v = self.values
         try:
