@@ -204,6 +204,23 @@ def test_an_estimate_measured_before_the_last_input_is_rate_limited_from_that_in
     assert all(c[1] == u for c, u in zip(sup.controllers["nmpc"].calls, (0.08, last, 0.05, 0.04)))
 
 
+def test_resume_starts_from_the_applied_flow_and_forgets_the_plan_of_before():
+    """After a pause (the controller node deactivated, then activated) the first input steps
+    from the applied flow the estimate reports, also when that estimate's measurement time is
+    not after the last input of before the pause (which would otherwise count as a lagging
+    estimate: u_{-1} the old input); and a failed solve does not fall back on the plan of before."""
+    up = [Q_MAX] * N
+    sup = supervisor("nmpc", nmpc=Scripted([up, up, None]))
+    d = sup.step(10.0, estimate(0.6, flow=0.08), measured_at=9.9)
+    assert d.u == clip(Q_MAX, 0.08)
+    sup.resume()  # meanwhile the valve went to its fail-safe flow, 0
+    d = sup.step(10.0 + T_S, estimate(0.6, flow=0.0), measured_at=10.0)
+    assert (d.u_prev, d.u) == (0.0, clip(Q_MAX, 0.0))
+    sup.resume()
+    d = sup.step(10.0 + 2 * T_S, estimate(0.6, flow=0.0), measured_at=10.0 + T_S)
+    assert not d.solution.status.startswith("fallback: shifted"), d.solution.status
+
+
 def test_stale_estimate_going_down_stops_at_the_input_bound():
     sup = supervisor("lmpc", reference=0.1)
     target = TANK.k_v * math.sqrt(0.1) - 0.05  # < q_min: the linear model's d for the lmpc

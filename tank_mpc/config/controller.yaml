@@ -35,3 +35,4 @@
     estimate_timeout: 5.0             # an estimate older than this [s] is stale: safe input, ERROR
     estimate_wait: 0.5                # wall seconds a sample waits for its estimate
     wait_for_subscribers: [""]        # node names that must subscribe to every controller topic (e.g. ["recorder"])
+    autostart: true                   # configure and activate at start (read-only; false: unconfigured until ros2 lifecycle set)

@@ -1,4 +1,4 @@
-"""ROS 2 node ``controller``: NMPC or LMPC on a timer of ``sample_time``.
+"""ROS 2 lifecycle node ``controller``: NMPC or LMPC on a timer of ``sample_time``.
 
 Each sample it takes the latest ``state_estimate`` (the filter of its design
 model, and the flow applied over the past sample as u_{-1}), the reference
@@ -28,6 +28,16 @@ previous plan (its remaining N - 1 moves), then the other controller, then holds
 input. A stale estimate (older than ``estimate_timeout``) or none moves the
 input, rate-limited, to the open-loop flow that holds the reference
 (k_v*sqrt(r) - d), and reports ERROR.
+
+Lifecycle (``rclpy.lifecycle``, :class:`tank_plant.ros.lifecycle.ManagedNode`; ``autostart``,
+read-only, true by default, configures and activates at start): ``configure`` builds the
+solvers of every mode and waits until they run compiled (at once from the cache); ``activate``
+starts commanding, bumplessly from the applied flow the next estimate reports
+(:meth:`ControllerSupervisor.resume`); ``deactivate`` stops solving and publishing
+``inlet_flow`` and ``predicted_level`` (lifecycle publishers): the plant's valve holds the last
+command until its ``command_timeout``, then goes to its ``failsafe_flow``; ``cleanup`` frees the
+solvers; ``shutdown`` finalizes. Parameters, references and estimates are taken in every state
+(the latest of each is used once active); /diagnostics says the state (``lifecycle_state``).
 """
 from __future__ import annotations
 
@@ -37,7 +47,7 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration as RclpyDuration
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message
 from rclpy.time import Time
@@ -56,8 +66,9 @@ from tank_mpc.supervisor import ERROR, OK, WARN, ControllerSupervisor, Decision
 from tank_plant.estimate import StateEstimate, finite_float
 from tank_plant.modes import CONTROLLER_MODES, MANUAL
 from tank_plant.params import package_config, read_parameter_files
-from tank_plant.ros.diagnostics import STARTUP_STATUS_PERIOD, diagnostic_array, diagnostic_status
+from tank_plant.ros.diagnostics import STARTUP_STATUS_PERIOD, STATUS_PERIOD, diagnostic_array, diagnostic_status
 from tank_plant.ros.delivery import WithMessageInfo
+from tank_plant.ros.lifecycle import AUTOSTART, ManagedNode
 from tank_plant.ros.graph import FirstDelivery, publishers_matched, subscribed_by
 from tank_plant.ros.outputs import listened
 from tank_plant.ros.names import (
@@ -96,10 +107,11 @@ CONTROLLER_SPECS = [
     Setting("wait_for_subscribers", "node names (e.g. recorder) that must subscribe to every topic the controller "
             "publishes before its status says outputs_connected", read_only=True),
     *MPCSettings.table().values(),
+    AUTOSTART,
 ]
 
 
-class ControllerNode(Node):
+class ControllerNode(ManagedNode):
     """NMPC / LMPC (see the module docstring); the policy is :class:`ControllerSupervisor`."""
 
     def __init__(self, **kwargs) -> None:
@@ -108,24 +120,20 @@ class ControllerNode(Node):
         defaults = read_parameter_files([package_config("tank_mpc", "controller.yaml")])
         self.parameter_values = declare_parameters(self, CONTROLLER_SPECS, defaults)
         values = self.parameter_values
+        # Bad parameters fail the start-up, configured or not; configure builds from them.
+        MPCSettings.from_mapping(values, source="controller parameters").check_against(self.tank)
         actions = [a for a in zip(values["operator.times"], values["operator.modes"], values["operator.manual_flows"])
                    if a[1] != ""]
-        self.supervisor = ControllerSupervisor(
-            self.tank, MPCSettings.from_mapping(values, source="controller parameters"), values["mode"],
-            values["nmpc.solver"], values["estimate_timeout"], operator_schedule(*map(list, zip(*actions)))
-            if actions else ())
-        if values["mode"] == MANUAL:
-            self.supervisor.set_manual_flow(values["manual_flow"])
-        # The first sample solves with the compiled solvers (at once from the cache that
-        # `make setup` fills; else after compiling them, a few seconds once per machine).
-        started = time.monotonic()
-        in_process = wait_compiled(self.supervisor.controllers)
-        self.get_logger().info(f"solvers loaded in {time.monotonic() - started:.2f} s"
-                               + (f"; in-process: {', '.join(in_process)}" if in_process else ""))
+        self.schedule_actions = operator_schedule(*map(list, zip(*actions))) if actions else ()
+        self.supervisor: ControllerSupervisor | None = None  # built by configure, freed by cleanup
+        self.active = False
+        self.sampled = False  # a sample was solved since the last activate
+        self.reference: ReferenceProfile | None = None  # the latest reference, for a supervisor built later
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
-        self.pub_flow = self.create_publisher(Float64, Topics.INLET_FLOW, DATA_QOS)
-        self.pub_prediction = self.create_publisher(JointTrajectory, Topics.PREDICTED_LEVEL, DATA_QOS)
+        # inlet_flow and predicted_level go out only while active.
+        self.pub_flow = self.create_lifecycle_publisher(Float64, Topics.INLET_FLOW, DATA_QOS)
+        self.pub_prediction = self.create_lifecycle_publisher(JointTrajectory, Topics.PREDICTED_LEVEL, DATA_QOS)
         # One predicted_level message, refilled each sample (its points rebuilt only when the
         # horizon changes): building N + 1 points anew took about 0.13 ms a sample at N = 10.
         self.prediction = JointTrajectory(joint_names=["level"])
@@ -171,10 +179,79 @@ class ControllerNode(Node):
         # in one process does not wake up for nothing.
         self.reference_status_timer = self.create_timer(REFERENCE_STATUS_PERIOD, self._flush_reference_status,
                                                         clock=steady, autostart=False)
-        self.idle_timer = self.create_timer(STARTUP_STATUS_PERIOD, self._on_idle_status, clock=steady)
-        self.pub_mode.publish(String(data=self.supervisor.mode))
-        self.get_logger().info(f"controller ready: mode={self.supervisor.mode}, N={self.supervisor.settings.N}, "
-                               f"T_s={self.tank.T_s} s")
+        self.idle_timer = self.create_timer(STATUS_PERIOD, self._on_idle_status, clock=steady)
+        self.pub_mode.publish(String(data=values["mode"]))
+        self.start(values["autostart"])
+        self.get_logger().info(f"controller ready ({self.lifecycle_state()}): mode={values['mode']}, "
+                               f"N={values['mpc.horizon']}, T_s={self.tank.T_s} s")
+
+    # -- lifecycle ---------------------------------------------------------------------
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        values = self.parameter_values
+        started = time.monotonic()
+        try:
+            supervisor = ControllerSupervisor(
+                self.tank, MPCSettings.from_mapping(values, source="controller parameters"), values["mode"],
+                values["nmpc.solver"], values["estimate_timeout"], self.schedule_actions)
+            if values["mode"] == MANUAL:
+                supervisor.set_manual_flow(values["manual_flow"])
+        except (ValueError, RuntimeError) as exc:
+            self.get_logger().error(f"configure failed: {exc}")
+            return TransitionCallbackReturn.FAILURE
+        # The first sample solves with the compiled solvers (at once from the cache that
+        # `make setup` fills; else after compiling them, a few seconds once per machine).
+        in_process = wait_compiled(supervisor.controllers)
+        if self.reference is not None:
+            supervisor.set_reference(self.reference)
+        self.supervisor = supervisor
+        self.get_logger().info(f"configured: solvers loaded in {time.monotonic() - started:.2f} s"
+                               + (f"; in-process: {', '.join(in_process)}" if in_process else ""))
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.supervisor.resume()
+        self.schedule = WallSampleSchedule(self.tank.T_s, self.parameter_values["estimate_wait"])
+        self.fresh_estimate, self.due_since, self.sampled = False, None, False
+        self.active = True
+        self._idle_status_every(STARTUP_STATUS_PERIOD)  # "waiting for the first state estimate" until a sample
+        self.get_logger().info("active: commanding from the next estimate, from its applied flow")
+        return super().on_activate(state)  # the lifecycle publishers
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._stop_sampling()
+        self.get_logger().warning("inactive: no inlet_flow; the plant's valve holds the last command until its "
+                                  "command_timeout, then goes to its failsafe_flow")
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.supervisor = None
+        self.get_logger().info("cleaned up: solvers freed")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._stop_sampling()
+        self.supervisor = None
+        return super().on_deactivate(state)  # the lifecycle publishers off (from active)
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        return self.on_shutdown(state)
+
+    def _stop_sampling(self) -> None:
+        """No sample is solved from now on (timers stopped; the next activate starts afresh)."""
+        self.active = self.sampled = False
+        if self.wall_clock:
+            self.deadline_timer.cancel()
+        else:
+            self.watchdog.cancel()
+            if self.sample_timer is not None:
+                self.destroy_timer(self.sample_timer)
+                self.sample_timer = None
+        self.due_since = None
+        self._idle_status_every(STATUS_PERIOD)  # the state goes on /diagnostics
+
+    def _idle_status_every(self, period: float) -> None:
+        self.idle_timer.timer_period_ns = round(period * 1e9)
+        self.idle_timer.reset()
 
     # -- parameters --------------------------------------------------------------------
     def _on_set_parameters(self, parameters: list[Parameter]):
@@ -190,23 +267,34 @@ class ControllerNode(Node):
         if "manual_flow" in names and (manual_flow is None or not q_min <= manual_flow <= q_max):
             return rejected(f"manual_flow must be a finite number in [{q_min}, {q_max}] m^3/s, "
                             f"got {values['manual_flow']!r}")
+        sup = self.supervisor
         try:
-            self.supervisor.configure(MPCSettings.from_mapping(values, source="controller parameters"))
+            settings = MPCSettings.from_mapping(values, source="controller parameters")
+            if sup is None:  # unconfigured: checked now, built by configure
+                settings.check_against(self.tank)
+            else:
+                sup.configure(settings)
         except (ValueError, RuntimeError) as exc:
             return rejected(str(exc))
+        mode_changed = values["mode"] != self.parameter_values["mode"]
         self.parameter_values = values
-        self.supervisor.estimate_timeout = values["estimate_timeout"]
         self.schedule.estimate_wait = values["estimate_wait"]
-        self._mode_changed(self.supervisor.switch(values["mode"]))
+        if sup is None:  # the mode configure starts in; the estimator follows it at once
+            if mode_changed:
+                self.pub_mode.publish(String(data=values["mode"]))
+            return accepted()
+        sup.estimate_timeout = values["estimate_timeout"]
+        self._mode_changed(sup.switch(values["mode"]), sup.mode)
         if "manual_flow" in names:
-            self.supervisor.set_manual_flow(manual_flow)
+            sup.set_manual_flow(manual_flow)
         return accepted()
 
-    def _mode_changed(self, event: str) -> None:
-        """After a switch (``event`` its text, '' none): on /diagnostics at the next sample and on controller_mode."""
+    def _mode_changed(self, event: str, mode: str) -> None:
+        """After a switch to ``mode`` (``event`` its text, '' none): on /diagnostics at the next
+        sample and on controller_mode."""
         if event:
             self._mode_event = event
-            self.pub_mode.publish(String(data=self.supervisor.mode))
+            self.pub_mode.publish(String(data=mode))
             self.get_logger().info(event)
 
     def _follow_operator(self) -> None:
@@ -232,6 +320,8 @@ class ControllerNode(Node):
         stamp = Time.from_msg(msg.header.stamp, clock_type=self.get_clock().clock_type)
         self.estimate_measured = stamp.nanoseconds / 1e9 if stamp.nanoseconds > 0 else None
         self.fresh_estimate = True
+        if not self.active:
+            return
         if self.wall_clock:
             self._on_wall_estimate()
         elif self.sample_timer is None:
@@ -283,13 +373,16 @@ class ControllerNode(Node):
         self._reference_status(DiagnosticStatus.WARN, reason, {})
 
     def _set_reference(self, profile: ReferenceProfile, source: str) -> None:
-        warning = self.supervisor.set_reference(profile)
+        self.reference = profile
+        sup = self.supervisor
+        warning = sup.set_reference(profile) if sup is not None else ""
         if warning:
             self.get_logger().warning(warning, throttle_duration_sec=1.0)
         self.reference_source = source
         self.references_received += 1
+        levels = (sup.reference if sup is not None else profile).levels
         self._reference_status(DiagnosticStatus.WARN if warning else DiagnosticStatus.OK, warning or "reference received",
-                               {"reference_levels_m": list(self.supervisor.reference.levels)})
+                               {"reference_levels_m": list(levels)})
 
     def _reference_status(self, level: bytes, message: str, values: dict) -> None:
         """A reference status goes out at once, or, within REFERENCE_STATUS_PERIOD of the last
@@ -380,8 +473,9 @@ class ControllerNode(Node):
         now = self.get_clock().now()
         age = math.inf if self.estimate_time is None else (now - self.estimate_time).nanoseconds / 1e9
         decision = self.supervisor.step(now.nanoseconds / 1e9, self.estimate, age, self.estimate_measured)
+        self.sampled = True
         if decision.mode_event:
-            self._mode_changed(decision.mode_event)
+            self._mode_changed(decision.mode_event, self.supervisor.mode)
         # On wall time the flow goes out first (the loop's latency). On sim time the plant
         # advances on inlet_flow: everything else of this sample goes out first, so that each
         # message of sample k is published before /clock = t_{k+1}.
@@ -404,7 +498,7 @@ class ControllerNode(Node):
                   "inlet_flow_m3s": decision.u, "previous_input_m3s": decision.u_prev,
                   "reference_m": decision.reference, "level_estimate_m": decision.level_estimate,
                   "disturbance_estimate_m3s": decision.disturbance_estimate,
-                  "reference_source": self.reference_source, "fallbacks": sup.fallbacks}
+                  "reference_source": self.reference_source, "fallbacks": sup.fallbacks, "lifecycle_state": "active"}
         if sup.mode == MANUAL:
             values["manual_flow_m3s"] = sup.manual_flow
         if self._mode_event:
@@ -412,15 +506,19 @@ class ControllerNode(Node):
         self._publish_status(LEVELS[decision.severity], solution.status, values)
 
     def _on_idle_status(self) -> None:
-        """Until the first sample, say every STARTUP_STATUS_PERIOD s what the controller waits
-        for: a reference, an estimate stream, its outputs reaching every discovered subscription
-        and the nodes of ``wait_for_subscribers``."""
-        if self.supervisor.samples > 0:
+        """Until the first sample since activate, say every STARTUP_STATUS_PERIOD s what the
+        controller waits for: its activation, a reference, an estimate stream, its outputs
+        reaching every discovered subscription and the nodes of ``wait_for_subscribers``."""
+        if self.sampled:
             self.idle_timer.cancel()
         else:
+            state = self.lifecycle_state()
             outputs = (self.pub_flow, self.pub_prediction, self.pub_mode, self.pub_diagnostics)
-            self._publish_status(DiagnosticStatus.WARN, "waiting for the first state estimate",
-                                 {"mode": self.supervisor.mode, "reference_source": self.reference_source,
+            message = ("waiting for the first state estimate" if self.active
+                       else f"lifecycle state {state}: not commanding")
+            self._publish_status(DiagnosticStatus.WARN, message,
+                                 {"lifecycle_state": state, "mode": self.parameter_values["mode"],
+                                  "reference_source": self.reference_source,
                                   "estimate_connected": self.sub_estimate.get_publisher_count() > 0
                                   and publishers_matched(self),
                                   "outputs_connected": publishers_matched(self) and subscribed_by(

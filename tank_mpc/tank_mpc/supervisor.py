@@ -124,6 +124,17 @@ class ControllerSupervisor:
         self.consecutive_failures = 0
         return f"switched {old} -> {mode}"
 
+    def resume(self) -> None:
+        """Commanding starts again after a pause (the controller node's lifecycle: activate
+        after deactivate): the next sample starts from the applied flow the estimate reports,
+        not from the last input returned before the pause (the valve may have moved since, e.g.
+        to its fail-safe flow), and each controller cold, as after a mode switch (no shifted
+        plan of before the pause as its fallback)."""
+        self.last_flow, self.last_flow_time = None, -math.inf
+        for controller in self.controllers.values():
+            controller.reset()
+        self.consecutive_failures = 0
+
     def set_manual_flow(self, flow: float) -> None:
         """The operator's flow [m^3/s] for manual: finite and within [q_min, q_max], else ValueError."""
         p = self.params
