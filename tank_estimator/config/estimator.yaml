@@ -21,3 +21,4 @@
     stale_after: 6.0                       # no good measurement for this long [s] -> estimate stale
     input_wait: 0.5                        # wall seconds a measurement waits for its sample's applied flow
     wait_for_subscribers: [""]             # node names that must subscribe to every estimator topic (e.g. ["recorder"])
+    autostart: true                        # configure and activate at start (read-only; false: unconfigured until ros2 lifecycle set)

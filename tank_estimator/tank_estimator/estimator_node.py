@@ -1,4 +1,4 @@
-"""ROS 2 node ``estimator``: the offset-free estimators of both design models.
+"""ROS 2 lifecycle node ``estimator``: the offset-free estimators of both design models.
 
 On every measurement it runs both filters (so a controller switch is bumpless):
 propagate with the inlet flow applied over the past sample (``applied_inlet_flow``,
@@ -18,6 +18,14 @@ without a good measurement. A sample whose level is rejected or missing is still
 predicted with its applied flow (no correction, nothing published), so no sample
 interval is skipped when measurements return; of several levels that arrive
 without an applied flow between them (duplicates, a burst) only the newest is used.
+
+Lifecycle (:class:`tank_plant.ros.lifecycle.ManagedNode`; ``autostart``, read-only, true by
+default, configures and activates at start): ``configure`` builds the filters (the MHE's
+solver); ``activate`` starts them afresh (the first measurement after it starts them, as at
+start-up) and starts estimating and publishing (lifecycle publishers); ``deactivate`` stops
+both: measurements are not used, nothing is published (the controller's estimate goes stale
+after its ``estimate_timeout``: safe input); ``cleanup`` frees the filters; ``shutdown``.
+/diagnostics says the state (``lifecycle_state``).
 """
 from __future__ import annotations
 
@@ -26,7 +34,7 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.clock import Clock, ClockType
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from rclpy.time import Time
 from sensor_msgs.msg import JointState
@@ -42,6 +50,7 @@ from tank_plant.params import package_config, read_parameter_files
 from tank_plant.ros.diagnostics import STARTUP_STATUS_PERIOD, STATUS_PERIOD, diagnostic_array, diagnostic_status
 from tank_plant.ros.graph import publishers_matched, subscribed_by
 from tank_plant.ros.delivery import WithMessageInfo
+from tank_plant.ros.lifecycle import AUTOSTART, ManagedNode
 from tank_plant.ros.names import DATA_QOS, DEFAULT_NAMESPACE, LATCHED_QOS, Topics
 from tank_plant.ros.outputs import listened
 from tank_plant.ros.parameters import accepted, declare_parameters, declare_tank_parameters, rejected
@@ -62,10 +71,11 @@ ESTIMATOR_SPECS = [
             maximum=10.0),
     Setting("wait_for_subscribers", "node names (e.g. recorder) that must subscribe to every topic the estimator "
             "publishes before its status says outputs_connected", read_only=True),
+    AUTOSTART,
 ]
 
 
-class EstimatorNode(Node):
+class EstimatorNode(ManagedNode):
     """Offset-free estimation (see the module docstring): the policy is :class:`SamplePairing`."""
 
     def __init__(self, **kwargs) -> None:
@@ -74,14 +84,15 @@ class EstimatorNode(Node):
         defaults = read_parameter_files([package_config("tank_estimator", "estimator.yaml")])
         self.values = declare_parameters(self, ESTIMATOR_SPECS, defaults)
         self.tuning = EstimatorTuning.from_mapping(self.values, source="estimator parameters")
-        estimators = make_estimators(self.params, self.tuning, self.values["estimator.method"],
-                                     MHESettings.from_mapping(self.values, source="estimator parameters"))
-        self.pairing = SamplePairing(self.params, estimators, self.values["measurement_margin"])
+        self.mhe = MHESettings.from_mapping(self.values, source="estimator parameters")
+        self.pairing: SamplePairing | None = None  # built by configure, freed by cleanup
+        self.active = False
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
-        self.pub_estimate = self.create_publisher(JointState, Topics.STATE_ESTIMATE, DATA_QOS)
-        self.pub_level = self.create_publisher(Float64, Topics.LEVEL_ESTIMATE, DATA_QOS)
-        self.pub_disturbance = self.create_publisher(Float64, Topics.DISTURBANCE_ESTIMATE, DATA_QOS)
+        # The estimates go out only while active.
+        self.pub_estimate = self.create_lifecycle_publisher(JointState, Topics.STATE_ESTIMATE, DATA_QOS)
+        self.pub_level = self.create_lifecycle_publisher(Float64, Topics.LEVEL_ESTIMATE, DATA_QOS)
+        self.pub_disturbance = self.create_lifecycle_publisher(Float64, Topics.DISTURBANCE_ESTIMATE, DATA_QOS)
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, Topics.DIAGNOSTICS, DATA_QOS)
         self.inputs = [self.create_subscription(Float64, Topics.APPLIED_FLOW, self._on_applied_flow, DATA_QOS),
                        self.create_subscription(Float64, Topics.LEVEL, WithMessageInfo(self._on_level), DATA_QOS)]
@@ -99,8 +110,49 @@ class EstimatorNode(Node):
         # Every STARTUP_STATUS_PERIOD s until the inputs are connected, then every STATUS_PERIOD s.
         self.status_timer = self.create_timer(STARTUP_STATUS_PERIOD, self._publish_diagnostics, clock=steady)
         self.status_connected = False  # a status said inputs and outputs connected
-        self.get_logger().info(f"estimator ready: {self.values['estimator.method'].upper()} (nonlinear) and KF (linear) "
-                               "on (level, disturbance)")
+        self.start(self.values["autostart"])
+        self.get_logger().info(f"estimator ready ({self.lifecycle_state()}): {self.values['estimator.method'].upper()} "
+                               "(nonlinear) and KF (linear) on (level, disturbance)")
+
+    # -- lifecycle ---------------------------------------------------------------------
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            estimators = make_estimators(self.params, self.tuning, self.values["estimator.method"], self.mhe)
+        except (ValueError, RuntimeError) as exc:
+            self.get_logger().error(f"configure failed: {exc}")
+            return TransitionCallbackReturn.FAILURE
+        self.pairing = SamplePairing(self.params, estimators, self.values["measurement_margin"])
+        self.get_logger().info("configured: filters built")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        for f in self.pairing.filters.values():
+            f.tuning = self.tuning
+            f.reset()
+        self.pairing = SamplePairing(self.params, self.pairing.filters, self.values["measurement_margin"])
+        self.last_good = self.measured_at = None
+        self.active = True
+        self.get_logger().info("active: estimating from the next measurement")
+        return super().on_activate(state)  # the lifecycle publishers
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.active = False
+        self.wait_timer.cancel()
+        self.get_logger().warning("inactive: no estimates (the controller's goes stale after its estimate_timeout)")
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.pairing = None
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.active = False
+        self.wait_timer.cancel()
+        self.pairing = None
+        return super().on_deactivate(state)  # the lifecycle publishers off (from active)
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        return self.on_shutdown(state)
 
     # -- parameters ------------------------------------------------------------------
     def _on_set_parameters(self, parameters: list[Parameter]):
@@ -111,9 +163,10 @@ class EstimatorNode(Node):
         except ValueError as exc:
             return rejected(str(exc))
         self.values, self.tuning = values, tuning
-        self.pairing.measurement_margin = values["measurement_margin"]
-        for f in self.pairing.filters.values():
-            f.tuning = tuning
+        if self.pairing is not None:
+            self.pairing.measurement_margin = values["measurement_margin"]
+            for f in self.pairing.filters.values():
+                f.tuning = tuning
         return accepted()
 
     # -- inputs: messages in, one call, messages out ------------------------------------
@@ -126,9 +179,12 @@ class EstimatorNode(Node):
             self._handle(PairingResult(problem=f"ignored controller mode: {exc}"))
 
     def _on_applied_flow(self, msg: Float64) -> None:
-        self._handle(self.pairing.applied_flow(msg.data))
+        if self.active:
+            self._handle(self.pairing.applied_flow(msg.data))
 
     def _on_level(self, msg: Float64, message_info: dict) -> None:
+        if not self.active:
+            return
         rejected = self.pairing.rejected_measurements
         result = self.pairing.level(msg.data, time.monotonic())
         if self.pairing.rejected_measurements == rejected:
@@ -146,7 +202,8 @@ class EstimatorNode(Node):
         return self.get_clock().now()
 
     def _on_wait_timer(self) -> None:
-        self._handle(self.pairing.expire(time.monotonic(), self.values["input_wait"]))
+        if self.active:
+            self._handle(self.pairing.expire(time.monotonic(), self.values["input_wait"]))
 
     def _handle(self, result: PairingResult) -> None:
         if result.problem:
@@ -196,7 +253,10 @@ class EstimatorNode(Node):
             return
         age = self.estimate_age()
         stale = age > self.values["stale_after"]
-        if self.last_good is None:
+        state = self.lifecycle_state()
+        if not self.active:
+            level, message = DiagnosticStatus.WARN, f"lifecycle state {state}: not estimating"
+        elif self.last_good is None:
             level, message = DiagnosticStatus.WARN, "no measurement yet"
         elif stale:
             level, message = DiagnosticStatus.ERROR, f"estimate stale: no good measurement for {age:.1f} s"
@@ -204,18 +264,21 @@ class EstimatorNode(Node):
             level, message = DiagnosticStatus.WARN, self._last_problem
         else:
             level, message = DiagnosticStatus.OK, "ok"
-        p, estimate = self.pairing, self.pairing.estimate()
+        p = self.pairing
+        counts = {"measurements": p.measurements, "rejected_measurements": p.rejected_measurements,
+                  "rejected_inlet_flows": p.rejected_flows, "superseded_measurements": p.superseded_measurements,
+                  "predicted_samples": p.predicted_samples} if p is not None else {}
+        estimate = p.estimate() if p is not None else None
         matched = publishers_matched(self)
         inputs = matched and all(s.get_publisher_count() > 0 for s in self.inputs)
         outputs = matched and subscribed_by(self, (self.pub_estimate, self.pub_level, self.pub_disturbance,
                                                    self.pub_diagnostics), self.values["wait_for_subscribers"])
         status = diagnostic_status(
             self.get_fully_qualified_name(), "offset-free estimator", level, message,
-            {"active_design_model": self.active_model, "level_estimate_m": estimate.level[self.active_model],
-             "disturbance_estimate_m3s": estimate.disturbance[self.active_model], "estimate_age_s": age,
-             "stale": stale, "measurements": p.measurements, "rejected_measurements": p.rejected_measurements,
-             "rejected_inlet_flows": p.rejected_flows, "superseded_measurements": p.superseded_measurements,
-             "predicted_samples": p.predicted_samples,
+            {"lifecycle_state": state, "active_design_model": self.active_model,
+             "level_estimate_m": estimate.level[self.active_model] if estimate is not None else math.nan,
+             "disturbance_estimate_m3s": estimate.disturbance[self.active_model] if estimate is not None else math.nan,
+             "estimate_age_s": age, "stale": stale, **counts,
              "inputs_connected": inputs, "outputs_connected": outputs},
         )
         self.pub_diagnostics.publish(diagnostic_array(self, status))
