@@ -152,12 +152,15 @@ def node_factories(tanks: Iterable[int], kinds: Sequence[str], mode: str, parame
 
     Without ``parameter_services`` the nodes have no parameter services, no /rosout publisher
     and no type description service (their log goes to the child's log file): 7 services and
-    a publisher less per node, about half of its DDS endpoints. All nodes of a process share
+    a publisher less per node, about half of its DDS endpoints; and the lifecycle nodes no
+    lifecycle services and transition events (5 services and a publisher more): they start
+    configured and active (``autostart``) and stay so. All nodes of a process share
     one DDS participant, where creating or deleting an endpoint costs more the more endpoints
     it has: 50 tanks in one process were torn down in 1.2 s so, in 15 s with the services.
 
     The plants integrate in closed form (:mod:`tank_plant.exact_level`: 6 us a step against
     0.2 ms for CVODES, and within 1e-15 m of a DOP853 integration at rtol 1e-14)."""
+    from rclpy.lifecycle import LifecycleNode
     from rclpy.parameter import Parameter
 
     from tank_bringup_scripts.reference_publisher import ReferencePublisher
@@ -172,6 +175,10 @@ def node_factories(tanks: Iterable[int], kinds: Sequence[str], mode: str, parame
     options = {} if parameter_services else {"start_parameter_services": False, "enable_rosout": False}
     lean = [] if parameter_services else [Parameter(START_TYPE_DESCRIPTION_SERVICE, value=False)]
     own = {"plant": {"integrator": IntegratorSettings(method=EXACT)}}
+    if not parameter_services:
+        for kind, cls in classes.items():
+            if issubclass(cls, LifecycleNode):
+                own.setdefault(kind, {})["enable_communication_interface"] = False
     return [partial(classes[kind], namespace=namespace(tank), parameter_overrides=overrides.get(kind, []) + lean,
                     **options, **own.get(kind, {}))
             for kind in NODE_ORDER if kind in kinds for tank in tanks]

@@ -3,8 +3,10 @@
 ``python -m tank_bringup_scripts.run --mode nmpc --scenario paper --clock lockstep
 --duration 400 --bag DIR [--csv FILE]`` starts the recorder, the reference
 publisher, the estimator, the controller and the plant, each its own process
-with the packages' parameter files, waits until the graph is connected (the
-recorder matched, the controller has its reference), starts the plant, shows
+with the packages' parameter files (the lifecycle nodes with ``autostart:=false``),
+configures and then activates the lifecycle nodes through their services
+(tank_bringup_scripts.lifecycle_manager; a failed transition ends the run), waits until the
+graph is connected (the recorder matched, the controller has its reference), starts the plant, shows
 the progress (sim time, level, flow), and at the end or on Ctrl-C / SIGTERM
 stops every process (SIGINT, SIGKILL for any still running after 4.5 s) so the bag is finalized.
 Exits non-zero if a node died. By default the stack runs in its own ROS domain
@@ -66,6 +68,8 @@ NODE_TOPICS = {
     "controller": ["inlet_flow", "predicted_level", "controller_mode"],
     "plant": ["level", "true_level", "applied_inlet_flow"],
 }
+#: The lifecycle nodes of the stack by ``--plant``, in the order they are configured and activated.
+MANAGED_NODES = {"sim": ("estimator", "controller"), "opcua": ("plant", "estimator", "controller")}
 
 
 def _die_with_parent() -> None:
@@ -193,7 +197,7 @@ def run_parameters(args: argparse.Namespace, config, bag: Path | None) -> dict:
     # those of --wait-for-subscriber (each node's first messages reach them too)
     subscribers = (["recorder"] if bag is not None else []) + (["live"] if args.live else []) + args.wait_for_subscriber
     nodes = {
-        "/**": {"use_sim_time": sim_time},
+        "/**": {"use_sim_time": sim_time, "autostart": False},  # the lifecycle manager brings them up
         "/**/plant": {
             "use_sim_time": False, "clock_mode": args.clock, "real_time_factor": float(args.rate),
             "initial_level": sc.initial_level, "disturbance": sc.disturbance,
@@ -299,7 +303,8 @@ def main(argv: list[str] | None = None) -> int:
     def params(node: str) -> list[str]:
         return [arg for f in node_files[node] for arg in ("--params-file", f)]
 
-    from tank_bringup_scripts.monitor import Monitor, StopRequested  # rclpy only from here on
+    from tank_bringup_scripts.lifecycle_manager import LifecycleManager, TransitionFailed  # rclpy only from here on
+    from tank_bringup_scripts.monitor import Monitor, StopRequested
 
     stack = Stack(workdir, env, None if links is None else links.environment)
     monitor = None  # created once the children start: its rclpy start-up overlaps theirs
@@ -339,6 +344,11 @@ def main(argv: list[str] | None = None) -> int:
                 raise RuntimeError("; ".join(f"node '{c.name}' died (exit code {c.process.returncode}):\n{c.tail()}" for c in dead))
 
         deadline = time.monotonic() + args.timeout
+        try:
+            LifecycleManager(monitor.node, MANAGED_NODES[args.plant], monitor.spin, check).bring_up(deadline)
+        except TransitionFailed as exc:
+            child = next(c for c in stack.children if c.name == exc.node)
+            raise RuntimeError(f"{exc}:\n{child.tail()}") from None
         monitor.wait_until(lambda: (recorder is None or "recorder ready" in recorder.lines) and monitor.stack_ready
                            and (live is None or any(line.startswith("live ready") for line in live.lines)),
                            check, deadline, "the stack to connect")
