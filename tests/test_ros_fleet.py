@@ -290,6 +290,40 @@ def test_fleet_judges_a_flow_that_overtook_its_level():
     assert [round(w, 6) for w, _ in by_reception.missed] == [round(T_S + 0.021, 6), 2 * T_S], by_reception.missed
 
 
+@pytest.mark.parametrize("parameter_services", [False, True], ids=["lean", "parameter services"])
+def test_fleet_lifecycle_nodes_are_active_and_lean_without_lifecycle_services(parameter_services):
+    """The fleet's estimators and controllers start active (autostart); lean, they have no
+    lifecycle services (5 per node; rcl makes the transition-event publisher in any case),
+    with parameter services they have them (``ros2 lifecycle`` on a fleet)."""
+    import rclpy
+    from rclpy.context import Context
+
+    from tank_bringup_scripts.fleet import node_factories
+
+    context = Context()
+    rclpy.init(context=context, domain_id=int(ros_environment()["ROS_DOMAIN_ID"]))
+    nodes = []
+    try:
+        for factory in node_factories([1], ("estimator", "controller"), "nmpc", parameter_services):
+            nodes.append(factory(context=context))
+        for node in nodes:
+            services = {s.srv_name.rsplit("/", 1)[-1] for s in node.services}
+            publishers = {name for name, _ in node.get_publisher_names_and_types_by_node(node.get_name(),
+                                                                                        node.get_namespace())}
+            assert node.lifecycle_state() == "active", node.get_name()
+            lifecycle = {"change_state", "get_state", "get_available_states", "get_available_transitions",
+                         "get_transition_graph"}
+            assert f"{node.get_fully_qualified_name()}/transition_event" in publishers
+            if parameter_services:
+                assert lifecycle <= services, services
+            else:
+                assert services == set(), services
+    finally:
+        for node in nodes:
+            node.destroy_node()
+        context.try_shutdown()
+
+
 def test_fleet_on_one_machine(fleet_runs):
     """4 tanks in 2 processes: every flow of 12 s of steady running on time as the test's own
     subscriber sees it and as the fleet's watcher reports; the fleet ends by itself after its

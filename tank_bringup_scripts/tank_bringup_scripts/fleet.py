@@ -153,8 +153,8 @@ def node_factories(tanks: Iterable[int], kinds: Sequence[str], mode: str, parame
     Without ``parameter_services`` the nodes have no parameter services, no /rosout publisher
     and no type description service (their log goes to the child's log file): 7 services and
     a publisher less per node, about half of its DDS endpoints; and the lifecycle nodes no
-    lifecycle services and transition events (5 services and a publisher more): they start
-    configured and active (``autostart``) and stay so. All nodes of a process share
+    lifecycle services (5 more; rcl makes their transition-event publisher in any case): they
+    start configured and active (``autostart``) and stay so. All nodes of a process share
     one DDS participant, where creating or deleting an endpoint costs more the more endpoints
     it has: 50 tanks in one process were torn down in 1.2 s so, in 15 s with the services.
 
