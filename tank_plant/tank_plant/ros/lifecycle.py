@@ -51,6 +51,12 @@ class ManagedNode(LifecycleNode):
         if hasattr(self, "_service_change_state"):  # with the communication interface
             refuse_invalid_transitions(self)
 
+    def destroy_node(self) -> None:
+        """The node, then its state machine: that holds the rcl node (and rcl's transition-event
+        publisher) until it is destroyed, which rclpy's destroy_node does not do."""
+        super().destroy_node()
+        self._state_machine.destroy_when_not_in_use()
+
     def lifecycle_state(self) -> str:
         """The label of the current state (unconfigured, inactive, active, finalized)."""
         return self._state_machine.current_state[1]
