@@ -87,10 +87,10 @@ def test_controller_lifecycle_every_transition_bumpless_and_the_valve_after_deac
         t_configured = time.monotonic()
         assert life.change(Transition.TRANSITION_CONFIGURE) is False and life.state() == State.PRIMARY_STATE_INACTIVE
         estimates_after(t_configured, 8)
+        assert flows() == []
         wait_for(lambda: any(s.get("lifecycle_state") == "inactive" and s["message"].startswith("lifecycle state")
                              for s in probe.statuses("/tank/controller", t_configured)), 10,
                  "a status of the inactive controller")
-        assert flows() == []
         # the valve: no command yet, so the plant went to its fail-safe flow after command_timeout
         wait_for(lambda: probe.messages("/tank/applied_inlet_flow")[-1].data == 0.0, 2 * COMMAND_TIMEOUT,
                  "the plant's fail-safe flow")
