@@ -1,10 +1,16 @@
-"""``make test``: the whole suite as two pytest sessions at once, so that both cores work.
+"""``make test``: the whole suite as three pytest sessions at once, so that both cores work.
 
 * The tests marked ``realtime`` (wall-clock deadlines, real-time windows, timeouts that
   count wall seconds) run one after another at the machine's normal priority, with their
-  output on this terminal: they see the machine as a serial run gives it to them.
+  output on this terminal: they see the machine as a serial run gives it to them, with
+  one exception:
+* the ``realtime`` tests also marked ``lowcpu`` (most of their wall time a long real-time
+  window at a few per cent of a core: the 60 s TLS fleet, the live server's 60 s load, the
+  60 s OPC UA run, the isolation attacks' 20 s intruders; measured in docs/testing.md) run
+  one after another in a second session at normal priority beside them, their output shown
+  when they are done. The two real-time sessions together want less than both cores.
 * All other tests (pure Python, lockstep and sim-time runs, packaging) run beside them in a
-  second session under the ``SCHED_IDLE`` policy (``chrt --idle 0``, which any user may
+  third session under the ``SCHED_IDLE`` policy (``chrt --idle 0``, which any user may
   set for his own processes; their children inherit it), their output shown when they are
   done. Linux gives such a process a CPU only when no normal one wants it, and a normal
   process that wakes up takes the CPU from it at once, so these tests use the time the
@@ -12,31 +18,48 @@
   tests missed their deadlines in one run.)
 
 Each session gets its own ROS domains (``support.processes.next_domain_id`` reserves each
-domain with a lock file), ``PYTEST_ARGS`` are passed to both (a ``-m`` among them joined to
-each session's own), and the exit status is the first failing session's (pytest's 5, "no
-tests collected", is an error only when both collected none).
+domain with a lock file), ``PYTEST_ARGS`` are passed to every session (a ``-m`` among them
+joined to each session's own), and the exit status is the first failing session's (pytest's
+5, "no tests collected", is an error only when all collected none). The suite ends with each
+session's exit status and wall time.
 
 Usage: ``python tests/support/suite.py [PYTEST_ARGS...]``.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
-#: The two sessions: name and marker expression (``slow`` stays out, as pytest.ini says).
-SESSIONS = (("realtime", "realtime and not slow"), ("other", "not realtime and not slow"))
 #: pytest's exit status when it collected no test.
 NO_TESTS = 5
 
 REPO = Path(__file__).resolve().parents[2]
 
 
+@dataclass(frozen=True)
+class Session:
+    name: str
+    marker: str  # its tests (``slow`` stays out, as pytest.ini says)
+    idle: bool  # under SCHED_IDLE, else at normal priority
+
+
+#: The sessions, the first one's output on the terminal; together they hold every test once.
+SESSIONS = (
+    Session("realtime", "realtime and not lowcpu and not slow", idle=False),
+    Session("realtime lowcpu", "realtime and lowcpu and not slow", idle=False),
+    Session("other", "not realtime and not slow", idle=True),
+)
+
+
 def _background() -> None:
-    """In the child of the background session, before it runs pytest: SCHED_IDLE."""
+    """In the child of an idle session, before it runs pytest: SCHED_IDLE."""
     os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
 
 
@@ -62,29 +85,56 @@ def _pytest(marker: str, args: list[str]) -> list[str]:
     return [sys.executable, "-m", "pytest", "-q", "tests", "-m", marker, *rest]
 
 
+class _Running:
+    """One session's pytest process, its exit status and its wall time once it ends."""
+
+    def __init__(self, session: Session, args: list[str], start: float, output=None) -> None:
+        self.session, self.output, self.wall = session, output, None
+        self.process = subprocess.Popen(_pytest(session.marker, args), cwd=REPO, stdout=output,
+                                        stderr=None if output is None else subprocess.STDOUT,
+                                        preexec_fn=_background if session.idle else None)
+        self._waiter = threading.Thread(target=self._wait, args=(start,), daemon=True)
+        self._waiter.start()
+
+    def _wait(self, start: float) -> None:
+        self.process.wait()
+        self.wall = time.monotonic() - start
+
+    def join(self) -> int:
+        self._waiter.join()
+        return self.process.returncode
+
+    def terminate(self) -> None:
+        if self.process.poll() is None:
+            self.process.terminate()
+        self.process.wait()
+
+
 def main(args: list[str]) -> int:
     start = time.monotonic()
-    (fg_name, fg_marker), (bg_name, bg_marker) = SESSIONS
-    with tempfile.TemporaryFile("w+") as bg_output:
-        background = subprocess.Popen(_pytest(bg_marker, args), cwd=REPO, stdout=bg_output,
-                                      stderr=subprocess.STDOUT, preexec_fn=_background)
+    foreground, *others = SESSIONS
+    with contextlib.ExitStack() as files:
+        outputs = [files.enter_context(tempfile.TemporaryFile("w+")) for _ in others]
+        background = [_Running(s, args, start, output) for s, output in zip(others, outputs)]
         try:
-            print(f"== {fg_name} tests (normal priority; the {bg_name} tests run beside them under "
-                  "SCHED_IDLE, their output follows)", flush=True)
-            fg_code = subprocess.call(_pytest(fg_marker, args), cwd=REPO)
-            fg_wall = time.monotonic() - start
-            bg_code = background.wait()
+            names = " and the ".join(f"{s.name} tests ({'SCHED_IDLE' if s.idle else 'normal priority'})"
+                                     for s in others)
+            print(f"== {foreground.name} tests (normal priority; the {names} run beside them, their output "
+                  "follows)", flush=True)
+            running = _Running(foreground, args, start)
+            codes = [running.join(), *(b.join() for b in background)]
         except BaseException:
-            background.terminate()
-            background.wait()
+            for b in background:
+                b.terminate()
             raise
-        bg_output.seek(0)
-        print(f"\n== {bg_name} tests", flush=True)
-        sys.stdout.write(bg_output.read())
+        for b in background:
+            b.output.seek(0)
+            print(f"\n== {b.session.name} tests", flush=True)
+            sys.stdout.write(b.output.read())
     wall = time.monotonic() - start
-    print(f"\n== suite: {fg_name} tests exit {fg_code} ({fg_wall:.0f} s), {bg_name} tests exit {bg_code}; "
-          f"{wall:.0f} s in all", flush=True)
-    codes = [fg_code, bg_code]
+    summary = ", ".join(f"{r.session.name} tests exit {code} ({r.wall:.0f} s)"
+                        for r, code in zip([running, *background], codes))
+    print(f"\n== suite: {summary}; {wall:.0f} s in all", flush=True)
     if all(code == NO_TESTS for code in codes):
         print("ERROR: pytest collected no tests", file=sys.stderr)
         return 1
