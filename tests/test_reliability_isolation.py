@@ -346,7 +346,6 @@ def attacks(tmp_path_factory):
 
 
 @pytest.mark.realtime
-@pytest.mark.lowcpu
 @pytest.mark.skipif(bool(cannot_make_netns()), reason=cannot_make_netns() or "ok")
 @pytest.mark.parametrize("case", ["before", "after"])
 def test_intruder_on_another_host_matches_nothing_of_the_stack(attacks, case):
@@ -366,7 +365,6 @@ def test_intruder_on_another_host_matches_nothing_of_the_stack(attacks, case):
 
 
 @pytest.mark.realtime
-@pytest.mark.lowcpu
 @pytest.mark.skipif(bool(cannot_make_netns()), reason=cannot_make_netns() or "ok")
 def test_same_intruder_reaches_a_stack_with_network_discovery(attacks):
     """The control: the same intruder does reach a stack started with --network-discovery, both

@@ -29,6 +29,16 @@ def _run(env: dict[str, str], log, duration: float) -> NodeProcess:
                         "--domain-id", env["ROS_DOMAIN_ID"]], env, log, capture=True)
 
 
+def _dead(process: psutil.Process) -> bool:
+    """Exited: gone, or a zombie, which holds no memory and no file any more. (The killed
+    nodes' parent, the run script, dies with them, and the init process of this machine
+    reaps such orphans only about 1.7 s later: psutil.wait_procs waited for that.)"""
+    try:
+        return process.status() == psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return True
+
+
 def _kill_whole_stack(run: NodeProcess) -> None:
     """SIGKILL to the run script and all its children at once (no SIGINT reaches them first);
     then the participants' own segments they leave (``fastrtps_<id>``, 0.5 MB each, named after
@@ -38,8 +48,8 @@ def _kill_whole_stack(run: NodeProcess) -> None:
                 if m.path.startswith(f"{SHM}/fastrtps_") and "_port" not in m.path}
     for process in stack:
         process.kill()
-    psutil.wait_procs(stack, timeout=10)
     run.process.wait(10)
+    wait_for(lambda: all(_dead(p) for p in stack), 10, "every process of the killed stack to exit")
     segments |= {f"{name}_el" for name in segments}
     for name in segments - shm_in_use():
         (SHM / name).unlink(missing_ok=True)

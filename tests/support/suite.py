@@ -34,6 +34,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -58,9 +59,47 @@ SESSIONS = (
 )
 
 
-def _background() -> None:
-    """In the child of an idle session, before it runs pytest: SCHED_IDLE."""
-    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+class IdleGroup:
+    """A cgroup (v1 ``cpu`` controller) with ``cpu.idle`` set, for the idle session and all its
+    children. SCHED_IDLE alone does not hold them back: with ``sched_autogroup_enabled`` (the
+    default) every process that starts a session of its own, as each node process does
+    (``Stack.spawn``), gets an autogroup of its own, and the scheduler shares the CPU fairly
+    between the groups first: a SCHED_IDLE node in its own group took half a core from a
+    busy loop of normal priority (measured here: 1.5 s of 3 s each), and in such a group of
+    cpu.idle 0.3 s of it. Without the controller (not root, cgroup v2 only): None."""
+
+    ROOT = Path("/sys/fs/cgroup/cpu")
+
+    def __init__(self) -> None:
+        self.path = self.ROOT / f"tank_suite_idle_{os.getpid()}"
+        self.path.mkdir()
+        (self.path / "cpu.idle").write_text("1")
+
+    @classmethod
+    def make(cls) -> "IdleGroup | None":
+        try:
+            return cls()
+        except OSError:
+            return None
+
+    def enter(self) -> None:
+        """In a child before it runs pytest: into the group (its children inherit it)."""
+        (self.path / "cgroup.procs").write_text(str(os.getpid()))
+
+    def remove(self) -> None:
+        try:
+            self.path.rmdir()
+        except OSError as exc:  # a process of the session outlived it
+            print(f"warning: {self.path} not removed: {exc}", file=sys.stderr)
+
+
+def _background(group: IdleGroup | None) -> Callable[[], None]:
+    """What the child of an idle session does before it runs pytest: SCHED_IDLE, in ``group``."""
+    def enter() -> None:
+        if group is not None:
+            group.enter()
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    return enter
 
 
 def _split_marker(args: list[str]) -> tuple[str | None, list[str]]:
@@ -88,11 +127,12 @@ def _pytest(marker: str, args: list[str]) -> list[str]:
 class _Running:
     """One session's pytest process, its exit status and its wall time once it ends."""
 
-    def __init__(self, session: Session, args: list[str], start: float, output=None) -> None:
+    def __init__(self, session: Session, args: list[str], start: float, output=None,
+                 group: IdleGroup | None = None) -> None:
         self.session, self.output, self.wall = session, output, None
         self.process = subprocess.Popen(_pytest(session.marker, args), cwd=REPO, stdout=output,
                                         stderr=None if output is None else subprocess.STDOUT,
-                                        preexec_fn=_background if session.idle else None)
+                                        preexec_fn=_background(group) if session.idle else None)
         self._waiter = threading.Thread(target=self._wait, args=(start,), daemon=True)
         self._waiter.start()
 
@@ -113,12 +153,15 @@ class _Running:
 def main(args: list[str]) -> int:
     start = time.monotonic()
     foreground, *others = SESSIONS
+    group = IdleGroup.make()
+    idle = "SCHED_IDLE" + ("" if group is None else " in a cgroup of cpu.idle")
     with contextlib.ExitStack() as files:
+        if group is not None:
+            files.callback(group.remove)
         outputs = [files.enter_context(tempfile.TemporaryFile("w+")) for _ in others]
-        background = [_Running(s, args, start, output) for s, output in zip(others, outputs)]
+        background = [_Running(s, args, start, output, group) for s, output in zip(others, outputs)]
         try:
-            names = " and the ".join(f"{s.name} tests ({'SCHED_IDLE' if s.idle else 'normal priority'})"
-                                     for s in others)
+            names = " and the ".join(f"{s.name} tests ({idle if s.idle else 'normal priority'})" for s in others)
             print(f"== {foreground.name} tests (normal priority; the {names} run beside them, their output "
                   "follows)", flush=True)
             running = _Running(foreground, args, start)
