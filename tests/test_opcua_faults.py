@@ -211,7 +211,7 @@ def test_a_server_whose_certificate_the_bridge_does_not_trust_is_refused(rig):
     assert rig.probe.count("/tank/level") == 0
 
 
-@pytest.mark.lowcpu  # 10 s of outage and 2 s samples: waits at a few per cent of a core
+@pytest.mark.window  # a 10 s outage and 2 s samples: wall time it cannot shorten
 def test_connection_lost_mid_run_and_back_no_stale_level_loop_back_within_two_samples(rig):
     """The loop (estimator, controller, bridge, stand-in) on wall time at T_s = 2 s, at rest at
     0.4 m; the PLC stops answering (SIGSTOP: like a pulled cable, no TCP reset) for OUTAGE s,

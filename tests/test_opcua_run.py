@@ -9,7 +9,7 @@ from support.processes import NodeProcess
 from tank_bringup_scripts.identify import main as identify_main, read_bag
 from tank_plant.model import load_tank_parameters
 
-pytestmark = [pytest.mark.ros, pytest.mark.realtime, pytest.mark.lowcpu]
+pytestmark = [pytest.mark.ros, pytest.mark.realtime, pytest.mark.window]
 
 
 def test_run_plant_opcua_closes_the_loop_through_the_stand_in_and_its_bag_identifies_the_tank(tmp_path, ros_env):

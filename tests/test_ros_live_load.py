@@ -21,7 +21,7 @@ from support.probe import Probe
 from support.processes import NodeProcess, wait_for
 from tank_plant.ros.delivery import WithMessageInfo
 
-pytestmark = [pytest.mark.ros, pytest.mark.realtime, pytest.mark.lowcpu]
+pytestmark = [pytest.mark.ros, pytest.mark.realtime, pytest.mark.window]
 
 T_S = 2.0
 LOAD_SECONDS = 60.0

@@ -40,4 +40,4 @@ def test_every_test_in_exactly_one_session():
     in_realtime_sessions = {nodeid for nodeid, found in sessions.items()
                             for name in found if not next(s for s in SESSIONS if s.name == name).idle}
     assert in_realtime_sessions == realtime
-    assert len(tests) > 700 and any("lowcpu" in markers for markers in tests.values())
+    assert len(tests) > 700 and any("window" in markers for markers in tests.values())

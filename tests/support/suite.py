@@ -4,11 +4,11 @@
   count wall seconds) run one after another at the machine's normal priority, with their
   output on this terminal: they see the machine as a serial run gives it to them, with
   one exception:
-* the ``realtime`` tests also marked ``lowcpu`` (most of their wall time a long real-time
-  window at a few per cent of a core: the 60 s TLS fleet, the live server's 60 s load, the
-  60 s OPC UA run, the isolation attacks' 20 s intruders; measured in docs/testing.md) run
-  one after another in a second session at normal priority beside them, their output shown
-  when they are done. The two real-time sessions together want less than both cores.
+* the ``realtime`` tests also marked ``window`` (most of their wall time one long real-time
+  window that no CPU can shorten: the TLS fleet's 60 s, the live server's 60 s of load, the
+  60 s OPC UA run, the 10 s PLC outage; under a core on average, measured in
+  docs/testing.md) run one after another in a second session at normal priority beside
+  them, their output shown when they are done.
 * All other tests (pure Python, lockstep and sim-time runs, packaging) run beside them in a
   third session under the ``SCHED_IDLE`` policy (``chrt --idle 0``, which any user may
   set for his own processes; their children inherit it), their output shown when they are
@@ -53,8 +53,8 @@ class Session:
 
 #: The sessions, the first one's output on the terminal; together they hold every test once.
 SESSIONS = (
-    Session("realtime", "realtime and not lowcpu and not slow", idle=False),
-    Session("realtime lowcpu", "realtime and lowcpu and not slow", idle=False),
+    Session("realtime", "realtime and not window and not slow", idle=False),
+    Session("realtime window", "realtime and window and not slow", idle=False),
     Session("other", "not realtime and not slow", idle=True),
 )
 
