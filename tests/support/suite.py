@@ -11,11 +11,13 @@
   them, their output shown when they are done.
 * All other tests (pure Python, lockstep and sim-time runs, packaging) run beside them in a
   third session under the ``SCHED_IDLE`` policy (``chrt --idle 0``, which any user may
-  set for his own processes; their children inherit it), their output shown when they are
-  done. Linux gives such a process a CPU only when no normal one wants it, and a normal
-  process that wakes up takes the CPU from it at once, so these tests use the time the
-  real-time ones leave without delaying them. (At ``nice 10`` instead, three real-time
-  tests missed their deadlines in one run.)
+  set for his own processes; their children inherit it) and, where the cgroup ``cpu``
+  controller can be written (root), in a cgroup of ``cpu.idle`` (:class:`IdleGroup`: each
+  node process is in an autogroup of its own, and SCHED_IDLE alone does not hold those
+  back), their output shown when they are done. Linux gives such a process a CPU only
+  when no normal one wants it, and a normal process that wakes up takes the CPU from it at
+  once, so these tests use the time the real-time ones leave without delaying them. (At
+  ``nice 10`` instead, three real-time tests missed their deadlines in one run.)
 
 Each session gets its own ROS domains (``support.processes.next_domain_id`` reserves each
 domain with a lock file), ``PYTEST_ARGS`` are passed to every session (a ``-m`` among them
