@@ -12,12 +12,12 @@
 * All other tests (pure Python, lockstep and sim-time runs, packaging) run beside them in a
   third session under the ``SCHED_IDLE`` policy (``chrt --idle 0``, which any user may
   set for his own processes; their children inherit it) and, where the cgroup ``cpu``
-  controller can be written (root), in a cgroup of ``cpu.idle`` (:class:`IdleGroup`: each
-  node process is in an autogroup of its own, and SCHED_IDLE alone does not hold those
-  back), their output shown when they are done. Linux gives such a process a CPU only
-  when no normal one wants it, and a normal process that wakes up takes the CPU from it at
-  once, so these tests use the time the real-time ones leave without delaying them. (At
-  ``nice 10`` instead, three real-time tests missed their deadlines in one run.)
+  controller can be written (root), all in one cgroup (:class:`IdleGroup`: each node
+  process is in an autogroup of its own, and SCHED_IDLE alone does not hold those back),
+  their output shown when they are done. Linux gives a SCHED_IDLE process a CPU only when
+  no normal one of its group wants it, and the group weighs as one process against the
+  real-time sessions' processes, so these tests use mostly the time the real-time ones
+  leave. (At ``nice 10`` instead, three real-time tests missed their deadlines in one run.)
 
 Each session gets its own ROS domains (``support.processes.next_domain_id`` reserves each
 domain with a lock file), ``PYTEST_ARGS`` are passed to every session (a ``-m`` among them
@@ -62,20 +62,24 @@ SESSIONS = (
 
 
 class IdleGroup:
-    """A cgroup (v1 ``cpu`` controller) with ``cpu.idle`` set, for the idle session and all its
-    children. SCHED_IDLE alone does not hold them back: with ``sched_autogroup_enabled`` (the
-    default) every process that starts a session of its own, as each node process does
+    """A cgroup (v1 ``cpu`` controller, its default weight) for the idle session and all its
+    children, so that the whole session weighs as one process against the real-time ones.
+    SCHED_IDLE alone does not hold them back: with ``sched_autogroup_enabled`` (the default)
+    every process that starts a session of its own, as each node process does
     (``Stack.spawn``), gets an autogroup of its own, and the scheduler shares the CPU fairly
-    between the groups first: a SCHED_IDLE node in its own group took half a core from a
-    busy loop of normal priority (measured here: 1.5 s of 3 s each), and in such a group of
-    cpu.idle 0.3 s of it. Without the controller (not root, cgroup v2 only): None."""
+    between the groups first: a SCHED_IDLE busy loop in its own session took half a core
+    from a normal one (measured here: 1.5 s of 3 s each), so the idle session weighed as
+    many processes as it had nodes. ``cpu.idle`` instead starved it: the run script's 4.5 s
+    stop deadline ran out in two of its tests. Without the controller (not root, cgroup v2
+    only): None, SCHED_IDLE alone."""
 
     ROOT = Path("/sys/fs/cgroup/cpu")
+    SHARES = 1024  # an autogroup's weight: the session as one process
 
     def __init__(self) -> None:
         self.path = self.ROOT / f"tank_suite_idle_{os.getpid()}"
         self.path.mkdir()
-        (self.path / "cpu.idle").write_text("1")
+        (self.path / "cpu.shares").write_text(str(self.SHARES))
 
     @classmethod
     def make(cls) -> "IdleGroup | None":
@@ -156,7 +160,7 @@ def main(args: list[str]) -> int:
     start = time.monotonic()
     foreground, *others = SESSIONS
     group = IdleGroup.make()
-    idle = "SCHED_IDLE" + ("" if group is None else " in a cgroup of cpu.idle")
+    idle = "SCHED_IDLE" + ("" if group is None else ", all of it in one cgroup")
     with contextlib.ExitStack() as files:
         if group is not None:
             files.callback(group.remove)
