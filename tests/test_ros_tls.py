@@ -31,7 +31,7 @@ from support.limits import Q_MAX, Q_MIN, T_S
 from support.netns import Hosts, cannot_make_netns
 from support.processes import SUPPORT, Echo, NodeProcess, network_environment, ros_environment, stop_all, wait_for
 
-pytestmark = [pytest.mark.ros, pytest.mark.realtime, pytest.mark.window,
+pytestmark = [pytest.mark.ros, pytest.mark.realtime,
               pytest.mark.skipif(bool(cannot_make_netns()), reason=cannot_make_netns() or "ok")]
 
 TANKS = 10

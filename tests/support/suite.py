@@ -5,10 +5,10 @@
   output on this terminal: they see the machine as a serial run gives it to them, with
   one exception:
 * the ``realtime`` tests also marked ``window`` (most of their wall time one long real-time
-  window that no CPU can shorten: the TLS fleet's 60 s, the live server's 60 s of load, the
-  60 s OPC UA run, the 10 s PLC outage; under a core on average, measured in
-  docs/testing.md) run one after another in a second session at normal priority beside
-  them, their output shown when they are done.
+  window that no CPU can shorten: the live server's 60 s of load, the 60 s OPC UA run,
+  the 10 s PLC outage; a third of a core on average and no start-up of many processes at
+  once, measured in docs/testing.md) run one after another in a second session at normal
+  priority beside them, their output shown when they are done.
 * All other tests (pure Python, lockstep and sim-time runs, packaging) run beside them in a
   third session under the ``SCHED_IDLE`` policy (``chrt --idle 0``, which any user may
   set for his own processes; their children inherit it) and, where the cgroup ``cpu``
