@@ -240,6 +240,7 @@ def test_a_server_whose_certificate_the_bridge_does_not_trust_is_refused(rig):
     assert rig.probe.count("/tank/level") == 0
 
 
+@pytest.mark.window  # a 10 s outage and 2 s samples: wall time it cannot shorten
 @pytest.mark.skipif(bool(cannot_make_netns()), reason=cannot_make_netns() or "ok")
 def test_connection_lost_mid_run_and_back_no_stale_level_loop_back_within_two_samples(remote_rig):
     """The loop (estimator, controller, bridge; the stand-in on another host) on wall time at
