@@ -16,9 +16,9 @@ from pathlib import Path
 
 import psutil
 
-from bench.ros_bench import (
-    DOMAIN_BASE, FLEET_RSS_TANKS, LATENCY_SAMPLE_TIME, NODE_MODULES, Observer, _distribution, _env, _params_file,
-    _start, _stop,
+from bench.ros_support import (
+    DOMAIN_BASE, FLEET_RSS_TANKS, LATENCY_SAMPLE_TIME, NODE_MODULES, Observer, distribution, ros_env, params_file,
+    start_node, stop_nodes,
 )
 from tank_bringup_scripts.latency import judge_latencies
 from tank_bringup_scripts.live import EXECUTOR
@@ -175,8 +175,8 @@ def _window(observer: HopObserver, pids: dict[str, int], seconds: float) -> dict
     idle = lambda t: t.idle + t.iowait  # noqa: E731
     machine = 100.0 * (1.0 - (idle(busy_after) - idle(busy_before)) /
                        (sum(busy_after) - sum(busy_before)))
-    return {"samples": len(levels), "missed": len(missed), "latency_s": _distribution(latencies),
-            "level_to_estimate_s": _distribution(to_estimate), "estimate_to_flow_s": _distribution(to_flow),
+    return {"samples": len(levels), "missed": len(missed), "latency_s": distribution(latencies),
+            "level_to_estimate_s": distribution(to_estimate), "estimate_to_flow_s": distribution(to_flow),
             "cpu_percent": {n: 100.0 * (cpu_after[n] - cpu_before[n]) / wall for n in pids},
             "machine_busy_percent": machine, "load_before": load,
             HOPS: {"latency_s": latencies, "level_to_estimate_s": to_estimate, "estimate_to_flow_s": to_flow}}
@@ -188,7 +188,7 @@ def _pooled(windows: list[dict]) -> dict:
     for w in windows:
         for key, values in w.pop(HOPS).items():
             raw.setdefault(w["state"], {}).setdefault(key, []).extend(values)
-    return {state: {key: _distribution(values) for key, values in hops.items()} for state, hops in raw.items()}
+    return {state: {key: distribution(values) for key, values in hops.items()} for state, hops in raw.items()}
 
 
 def latency_windows(work: Path, windows: tuple[str, ...] = DEFAULT_WINDOWS, seconds: float = WINDOW,
@@ -198,10 +198,10 @@ def latency_windows(work: Path, windows: tuple[str, ...] = DEFAULT_WINDOWS, seco
     load falls on every state alike: the server and the clients start when a window needs them,
     stop when one no longer does, and get their window's scheduling policy. Each state's
     distributions are pooled over its windows (``pooled``); ``extra_p99_s`` compares those."""
-    env = _env(DOMAIN)
-    params = ["--params-file", str(_params_file(work, LATENCY_SAMPLE_TIME))]
+    env = ros_env(DOMAIN)
+    params = ["--params-file", str(params_file(work, LATENCY_SAMPLE_TIME))]
     observer = HopObserver(DOMAIN)
-    processes = {name: _start(module, params, env, work / f"{name}.log") for name, module in NODE_MODULES.items()}
+    processes = {name: start_node(module, params, env, work / f"{name}.log") for name, module in NODE_MODULES.items()}
     live = clients = live_executor = None
     out = {"sample_time_s": LATENCY_SAMPLE_TIME, "window_s": seconds, "windows": [], "client_messages": []}
     try:
@@ -213,7 +213,7 @@ def latency_windows(work: Path, windows: tuple[str, ...] = DEFAULT_WINDOWS, seco
                 out["client_messages"].append(clients.stop())
                 clients = None
             if live is not None and executor != live_executor:
-                _stop([live])
+                stop_nodes([live])
                 live = None
             if live is None and executor is not None:
                 live = _live(env, work, PORT, ["/tank"], params, "live", executor)
@@ -237,7 +237,7 @@ def latency_windows(work: Path, windows: tuple[str, ...] = DEFAULT_WINDOWS, seco
         if clients is not None:
             clients.process.kill()
             clients.process.wait()
-        _stop([*processes.values(), *([live] if live is not None else [])])
+        stop_nodes([*processes.values(), *([live] if live is not None else [])])
         observer.close()
     out["pooled"] = _pooled(out["windows"])
     p99 = {state: hops["latency_s"]["p99"] for state, hops in out["pooled"].items()}
@@ -248,9 +248,9 @@ def latency_windows(work: Path, windows: tuple[str, ...] = DEFAULT_WINDOWS, seco
 
 def cpu_one_tank(work: Path) -> dict:
     """The live process's CPU with one tank at T_s = 2 s and three clients (idle, as in ``with``)."""
-    env = _env(DOMAIN + 1)
-    params = ["--params-file", str(_params_file(work, 2.0))]
-    processes = {name: _start(module, params, env, work / f"cpu_{name}.log") for name, module in NODE_MODULES.items()}
+    env = ros_env(DOMAIN + 1)
+    params = ["--params-file", str(params_file(work, 2.0))]
+    processes = {name: start_node(module, params, env, work / f"cpu_{name}.log") for name, module in NODE_MODULES.items()}
     live = _live(env, work, PORT + 2, ["/tank"], params, "cpu_live")
     clients = counts = None
     try:
@@ -263,7 +263,7 @@ def cpu_one_tank(work: Path) -> dict:
     finally:
         if clients is not None:
             clients.process.kill()
-        _stop([*processes.values(), live])
+        stop_nodes([*processes.values(), live])
     return {"tanks": 1, "sample_time_s": 2.0, "clients": CLIENTS, "cpu_percent": cpu, "client_messages": counts}
 
 
@@ -272,7 +272,7 @@ def cpu_fleet(work: Path, tanks: int = FLEET_RSS_TANKS, executors: tuple[str, ..
     clients (idle, as in ``with``), for each of ``executors`` in turn: the fleet runs without its
     own ``--live`` and the live node is started as ``fleet --live`` starts it, with every tank's
     namespace, plus ``--executor``."""
-    env = _env(DOMAIN + 2)
+    env = ros_env(DOMAIN + 2)
     fleet = subprocess.Popen([sys.executable, "-m", "tank_bringup_scripts.fleet", "--tanks", str(tanks), "--no-watch",
                               "--domain-id", str(DOMAIN + 2)], env=env,
                              stdout=open(work / "fleet.log", "w"), stderr=subprocess.STDOUT, start_new_session=True)
@@ -294,12 +294,12 @@ def cpu_fleet(work: Path, tanks: int = FLEET_RSS_TANKS, executors: tuple[str, ..
             out["executors"][executor] = {"cpu_percent": cpu, "rss_mb": process.memory_info().rss / 2**20,
                                           "client_messages": clients.stop()}
             clients = None
-            _stop([live])
+            stop_nodes([live])
             live = None
     finally:
         if clients is not None:
             clients.process.kill()
-        _stop([fleet, *([live] if live is not None else [])])
+        stop_nodes([fleet, *([live] if live is not None else [])])
     out["cpu_percent"] = out["executors"][executors[0]]["cpu_percent"]
     return out
 

@@ -16,7 +16,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.ros_bench import NODE_MODULES, Observer, _distribution, _env, _start, _stop
+from bench.ros_support import NODE_MODULES, Observer, distribution, outcome, ros_env, start_node, stop_nodes
 from tank_bringup_scripts.latency import judge_latencies
 from tank_plant.model import load_tank_parameters
 from tank_plant.opcua_certs import BRIDGE_URI, STAND_IN_URI, make_certificate
@@ -34,7 +34,7 @@ def opcua_loop(domain: int, work: Path, duration: float = OPCUA_DURATION) -> dic
     password = keys / "password"
     password.write_text("bench password\n")
     endpoint, writes = f"opc.tcp://127.0.0.1:{PORT}/tank", work / "writes.txt"
-    env = _env(domain)
+    env = ros_env(domain)
     stand_in = subprocess.Popen(
         [sys.executable, "-m", "tank_plant.opcua_server", "--endpoint", endpoint, "--certificate", str(server.certificate),
          "--private-key", str(server.private_key), "--trust", str(bridge.certificate), "--password-file", str(password),
@@ -46,8 +46,8 @@ def opcua_loop(domain: int, work: Path, duration: float = OPCUA_DURATION) -> dic
         if "stand-in ready" not in stand_in.stdout.readline():
             raise RuntimeError(f"the stand-in did not start: {(work / 'stand_in.log').read_text()[-2000:]}")
         for name in ("reference_publisher", "estimator", "controller"):
-            processes.append(_start(NODE_MODULES[name], [], env, work / f"{name}.log"))
-        processes.append(_start("tank_plant.opcua_bridge", [
+            processes.append(start_node(NODE_MODULES[name], [], env, work / f"{name}.log"))
+        processes.append(start_node("tank_plant.opcua_bridge", [
             "-p", f"endpoint:={endpoint}", "-p", f"security.certificate:={bridge.certificate}",
             "-p", f"security.private_key:={bridge.private_key}", "-p", f"security.server_certificate:={server.certificate}",
             "-p", f"security.password_file:={password}"], env, work / "bridge.log"))
@@ -58,7 +58,7 @@ def opcua_loop(domain: int, work: Path, duration: float = OPCUA_DURATION) -> dic
         window_end = time.time()
         observer.spin_for(T_s)
     finally:
-        _stop(processes)
+        stop_nodes(processes)
         observer.close()
     levels = [t for t in observer.published["/tank"]["level"] if t <= window_end]
     written = [float(line.split()[0]) for line in writes.read_text().splitlines() if float(line.split()[0]) >= t_start]
@@ -66,16 +66,14 @@ def opcua_loop(domain: int, work: Path, duration: float = OPCUA_DURATION) -> dic
     missed = len(late)
     expected = int((window_end - t_start) / T_s)
     return {"sample_time_s": T_s, "duration_s": window_end - t_start, "samples": len(levels),
-            "samples_expected": expected, "missed_flows": missed, "latency_s": _distribution(latencies),
+            "samples_expected": expected, "missed_flows": missed, "latency_s": distribution(latencies),
             "security": "Basic256Sha256 SignAndEncrypt, user name and password"}
 
 
 def target(opcua: dict) -> list[dict]:
-    from bench.ros_bench import _outcome
-
-    return [_outcome("opcua_missed", f"OPC UA loop, {opcua['duration_s']:.0f} s: levels without a PLC write within "
+    return [outcome("opcua_missed", f"OPC UA loop, {opcua['duration_s']:.0f} s: levels without a PLC write within "
                      "T_s/2", opcua["missed_flows"], "==", 0, "count", "opcua.missed_flows"),
-            _outcome("opcua_latency_p99", "OPC UA loop: level publication -> setpoint write at the PLC, p99",
+            outcome("opcua_latency_p99", "OPC UA loop: level publication -> setpoint write at the PLC, p99",
                      opcua["latency_s"]["p99"], "<=", OPCUA_P99_TARGET, "s", "opcua.latency_s.p99")]
 
 

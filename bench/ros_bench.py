@@ -8,8 +8,6 @@ localhost-only discovery, and stops them (SIGINT, then SIGKILL).
 from __future__ import annotations
 
 import json
-import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -18,21 +16,19 @@ from pathlib import Path
 
 import numpy as np
 import psutil
-import yaml
 
+from bench.live_bench import markdown_lines as live_lines, run as live_run
+from bench.opcua_bench import opcua_loop, target as opcua_target
+from bench.ros_support import (
+    DOMAIN_BASE, FLEET_RSS_TANKS, LATENCY_SAMPLE_TIME, NODE_MODULES, Observer, distribution, outcome, params_file, ros_env, start_node,
+    stop_nodes,
+)
+from bench.tls_bench import markdown_lines as tls_lines, tls_loop
 from tank_bringup_scripts.latency import judge_latencies
 from tank_bringup_scripts.scenario import paper_scenario
 from tank_plant.model import load_tank_parameters
 from tank_plant.modes import MODES
 
-DOMAIN_BASE = 60
-NODE_MODULES = {
-    "plant": "tank_plant.plant_node",
-    "estimator": "tank_estimator.estimator_node",
-    "controller": "tank_mpc.controller_node",
-    "reference_publisher": "tank_bringup_scripts.reference_publisher",
-}
-LATENCY_SAMPLE_TIME = 0.1  # s: a fast loop, to get many samples in little time
 LATENCY_DURATION = 60.0  # s of wall time
 #: Wall seconds of steady running of the fleet (the fleet command's window, after its warm-up).
 FLEET_DURATION = 100.0
@@ -48,7 +44,7 @@ PAPER_RUNS = 3
 LOCKSTEP_WALL_TARGET = 4.0
 LOCKSTEP_SAMPLE_TARGET = 5e-3
 REALTIME_P99_TARGET = 5e-3
-FLEET_RSS_TARGET_MB, FLEET_RSS_TANKS = 3000.0, 100
+FLEET_RSS_TARGET_MB = 3000.0
 #: Issue 22: 1 000 tanks in real time on 2 cores (T_s = 2 s) leave at most about this much CPU
 #: per tank-sample [ms] (2 cores * 2 s / 1000 = 4 ms, less the watcher and some headroom).
 FLEET_CPU_TARGET_MS = 3.5
@@ -58,44 +54,13 @@ FLEET_COST_TANKS, FLEET_COST_DURATION = 100, 30.0
 NODE_RSS_TARGET_MB = 150.0
 
 
-def _env(domain: int) -> dict[str, str]:
-    env = dict(os.environ)
-    env.update(ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               FASTDDS_BUILTIN_TRANSPORTS="UDPv4", PYTHONUNBUFFERED="1")
-    return env
-
-
-def _start(module: str, ros_args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", module, "--ros-args", *ros_args], env=env,
-                            stdout=open(log, "w"), stderr=subprocess.STDOUT, start_new_session=True)
-
-
-def _stop(processes: list[subprocess.Popen]) -> None:
-    for p in processes:
-        if p.poll() is None:
-            p.send_signal(signal.SIGINT)
-    for p in processes:
-        try:
-            p.wait(5.0)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
-
-
-def _distribution(values, unit_scale: float = 1.0) -> dict:
-    v = np.asarray(values, dtype=float) * unit_scale
-    if v.size == 0:
-        return {"n": 0, "median": None, "p99": None, "max": None}
-    return {"n": int(v.size), "median": float(np.median(v)), "p99": float(np.percentile(v, 99)), "max": float(v.max())}
-
-
 def lockstep_wall_time(mode: str, domain: int, duration: float | None = None) -> float:
     """Wall seconds of ``run --clock lockstep`` for the paper scenario (``duration`` [s]
     of it; None: all of it), start-up included."""
     extra = [] if duration is None else ["--duration", f"{duration:g}"]
     start = time.monotonic()
     done = subprocess.run([sys.executable, "-m", "tank_bringup_scripts.run", "--mode", mode, "--clock", "lockstep",
-                           "--quiet", "--domain-id", str(domain), *extra], env=_env(domain),
+                           "--quiet", "--domain-id", str(domain), *extra], env=ros_env(domain),
                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     wall = time.monotonic() - start
     if done.returncode != 0:
@@ -121,70 +86,16 @@ def lockstep(mode: str, domain: int) -> dict:
             "per_sample_s": (wall["long"] - wall["short"]) / (samples["long"] - samples["short"])}
 
 
-class Observer:
-    """An rclpy node in this process recording, per namespace and topic (level, inlet_flow),
-    each message's publication time (its DDS source timestamp, when the publishing node sent
-    it) and its arrival at this node's callback [s, system clock]."""
-
-    def __init__(self, domain: int, namespaces: list[str]) -> None:
-        import rclpy
-        from rclpy.executors import SingleThreadedExecutor
-        from std_msgs.msg import Float64
-
-        from tank_plant.ros.delivery import WithMessageInfo
-        from tank_plant.ros.names import DATA_QOS
-
-        self.rclpy = rclpy
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=domain)
-        self.node = rclpy.create_node("bench_observer", context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.published: dict[str, dict[str, list[float]]] = {ns: {"level": [], "inlet_flow": []} for ns in namespaces}
-        self.arrivals: dict[str, dict[str, list[float]]] = {ns: {"level": [], "inlet_flow": []} for ns in namespaces}
-
-        def record(ns: str, topic: str):
-            def callback(_msg, message_info) -> None:
-                self.arrivals[ns][topic].append(time.time())
-                self.published[ns][topic].append(message_info["source_timestamp"] / 1e9)
-            return WithMessageInfo(callback)
-
-        for ns in namespaces:
-            for topic in ("level", "inlet_flow"):
-                self.node.create_subscription(Float64, f"{ns}/{topic}", record(ns, topic), DATA_QOS)
-
-    def clear(self) -> None:
-        for records in (self.published, self.arrivals):
-            for topics in records.values():
-                for times in topics.values():
-                    times.clear()
-
-    def spin_for(self, seconds: float) -> None:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            self.executor.spin_once(timeout_sec=0.01)
-
-    def close(self) -> None:
-        self.node.destroy_node()
-        self.rclpy.try_shutdown(context=self.context)
-
-
-def _params_file(directory: Path, sample_time: float) -> Path:
-    path = directory / "bench.yaml"
-    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": {"sample_time": sample_time}}}))
-    return path
-
-
 def realtime_loop(domain: int, work: Path) -> dict:
     """The loop's latency, from the plant's publication of a level to the controller's
     publication of the flow it brings about, and each timer's jitter, from the intervals
     between publications: all by the DDS source timestamps, so that the observer's own
     scheduling does not count (the latency at the observer's callbacks is kept beside it).
     And each node's RSS."""
-    env = _env(domain)
-    params = ["--params-file", str(_params_file(work, LATENCY_SAMPLE_TIME))]
+    env = ros_env(domain)
+    params = ["--params-file", str(params_file(work, LATENCY_SAMPLE_TIME))]
     observer = Observer(domain, ["/tank"])
-    processes = {name: _start(module, params, env, work / f"{name}.log") for name, module in NODE_MODULES.items()}
+    processes = {name: start_node(module, params, env, work / f"{name}.log") for name, module in NODE_MODULES.items()}
     try:
         observer.spin_for(5.0)  # warm-up: discovery, first samples, solver caches
         rss_warm = {n: psutil.Process(p.pid).memory_info().rss for n, p in processes.items()}
@@ -195,7 +106,7 @@ def realtime_loop(domain: int, work: Path) -> dict:
         # the flow of a level that came just before the window's end comes just after it
         observer.spin_for(LATENCY_SAMPLE_TIME)
     finally:
-        _stop(list(processes.values()))
+        stop_nodes(list(processes.values()))
         observer.close()
     published, arrivals = observer.published["/tank"], observer.arrivals["/tank"]
     levels = [t for t in published["level"] if t <= window_end]
@@ -209,8 +120,8 @@ def realtime_loop(domain: int, work: Path) -> dict:
     jitter_controller = np.abs(np.diff(flows) - LATENCY_SAMPLE_TIME)
     return {
         "sample_time_s": LATENCY_SAMPLE_TIME, "samples": len(levels), "missed_deadlines": missed,
-        "latency_s": _distribution(latencies), "latency_at_observer_s": _distribution(at_observer),
-        "plant_timer_jitter_s": _distribution(jitter_plant), "controller_timer_jitter_s": _distribution(jitter_controller),
+        "latency_s": distribution(latencies), "latency_at_observer_s": distribution(at_observer),
+        "plant_timer_jitter_s": distribution(jitter_plant), "controller_timer_jitter_s": distribution(jitter_controller),
         "rss_after_warmup_mb": {n: v / 2**20 for n, v in rss_warm.items()},
         "rss_end_mb": {n: v / 2**20 for n, v in rss_end.items()},
     }
@@ -225,7 +136,7 @@ def fleet(domain: int, work: Path) -> dict:
     with open(work / "fleet.log", "w") as log:
         subprocess.run([sys.executable, "-m", "tank_bringup_scripts.fleet", "--tanks", str(FLEET_RSS_TANKS),
                         "--mode", "nmpc", "--duration", f"{FLEET_DURATION:g}", "--domain-id", str(domain),
-                        "--json", str(report)], env=_env(domain), check=True, stdout=log, stderr=log)
+                        "--json", str(report)], env=ros_env(domain), check=True, stdout=log, stderr=log)
     return json.loads(report.read_text())["runs"][0]
 
 
@@ -236,7 +147,7 @@ def fleet_cost(domain: int, work: Path) -> dict:
     with open(work / "fleet_cost.log", "w") as log:
         subprocess.run([sys.executable, "-m", "bench.fleet_cost", "--tanks", str(FLEET_COST_TANKS),
                         "--duration", f"{FLEET_COST_DURATION:g}", "--json", str(report)],
-                       env=_env(domain), check=True, stdout=log, stderr=log)
+                       env=ros_env(domain), check=True, stdout=log, stderr=log)
     return json.loads(report.read_text())
 
 
@@ -252,23 +163,10 @@ def run(results: dict) -> None:
         ros["realtime"] = realtime_loop(domain, work)
         ros["fleet"] = fleet(domain + 1, work)
         ros["fleet_cost"] = fleet_cost(domain + 2, work)
-        from bench.opcua_bench import opcua_loop
-
         ros["opcua"] = opcua_loop(domain + 3, work)
-        from bench.tls_bench import tls_loop  # here: it imports this module
-
         ros["tls_loop"] = tls_loop(work)
-    from bench import live_bench  # it builds on this module's observer and helpers
-
-    ros["live"] = live_bench.run()
+    ros["live"] = live_run()
     results["ros"] = ros
-
-
-def _outcome(name: str, description: str, value: float | None, op: str, target: float, unit: str, source: str,
-             primary: bool = True) -> dict:
-    passed = value is not None and (value <= target if op == "<=" else value >= target if op == ">=" else value == target)
-    return {"name": name, "description": description, "value": value, "op": op, "target": target, "unit": unit,
-            "pass": bool(passed), "primary": primary, "source": f"ros.{source}"}
 
 
 def targets(ros: dict) -> list[dict]:
@@ -278,39 +176,37 @@ def targets(ros: dict) -> list[dict]:
         return []
     out = []
     for mode, ls in ros["lockstep"].items():
-        out += [_outcome(f"lockstep_wall[{mode}]", f"paper scenario through the ROS graph in lockstep, start-up "
+        out += [outcome(f"lockstep_wall[{mode}]", f"paper scenario through the ROS graph in lockstep, start-up "
                          f"included (median of {len(ls.get('paper_runs_s', [0]))} runs)", ls["wall_s"], "<=",
                          LOCKSTEP_WALL_TARGET, "s wall", f"lockstep.{mode}.wall_s"),
-                _outcome(f"lockstep_per_sample[{mode}]", f"lockstep cost per sample: ({LONG_DURATION:g} s run - "
+                outcome(f"lockstep_per_sample[{mode}]", f"lockstep cost per sample: ({LONG_DURATION:g} s run - "
                          f"{SHORT_DURATION:g} s run) / samples between", ls["per_sample_s"], "<=",
                          LOCKSTEP_SAMPLE_TARGET, "s", f"lockstep.{mode}.per_sample_s")]
     rt = ros["realtime"]
-    out.append(_outcome("latency_p99", f"real time: measurement -> flow latency p99, publication to publication "
+    out.append(outcome("latency_p99", f"real time: measurement -> flow latency p99, publication to publication "
                         f"(T_s = {rt['sample_time_s']} s)",
                         rt["latency_s"]["p99"], "<=", REALTIME_P99_TARGET, "s", "realtime.latency_s.p99"))
     for which in ("plant", "controller"):
-        out.append(_outcome(f"jitter_p99[{which}]", f"real time: {which} timer jitter p99",
+        out.append(outcome(f"jitter_p99[{which}]", f"real time: {which} timer jitter p99",
                             rt[f"{which}_timer_jitter_s"]["p99"], "<=", REALTIME_P99_TARGET, "s",
                             f"realtime.{which}_timer_jitter_s.p99"))
     for node, rss in rt["rss_end_mb"].items():
-        out.append(_outcome(f"rss[{node}]", f"RSS of the {node} node after warm-up and {LATENCY_DURATION:.0f} s "
+        out.append(outcome(f"rss[{node}]", f"RSS of the {node} node after warm-up and {LATENCY_DURATION:.0f} s "
                             "(earlier benchmark's bound)", max(rss, rt["rss_after_warmup_mb"][node]), "<=",
                             NODE_RSS_TARGET_MB, "MB", f"realtime.rss_end_mb.{node}", primary=False))
     fl = ros["fleet"]
-    out.append(_outcome(f"fleet_missed[{fl['tanks']}]", f"{fl['tanks']} tanks with NMPC in real time (fleet command, "
+    out.append(outcome(f"fleet_missed[{fl['tanks']}]", f"{fl['tanks']} tanks with NMPC in real time (fleet command, "
                         f"{fl['duration_s']:.0f} s): missed samples", fl["missed_samples"], "==", 0, "count",
                         "fleet.missed_samples"))
-    out.append(_outcome(f"fleet_rss_per_tank[{fl['tanks']}]", f"RSS per tank, {fl['tanks']} tanks "
+    out.append(outcome(f"fleet_rss_per_tank[{fl['tanks']}]", f"RSS per tank, {fl['tanks']} tanks "
                         f"(issue 11: {FLEET_RSS_TANKS} tanks in {FLEET_RSS_TARGET_MB / 1e3:g} GB)",
                         fl["rss_per_tank_mb"], "<=", FLEET_RSS_TARGET_MB / FLEET_RSS_TANKS, "MB",
                         "fleet.rss_per_tank_mb"))
-    out.append(_outcome(f"fleet_cpu_per_tank_sample[{fl['tanks']}]", f"CPU per tank-sample, {fl['tanks']} tanks "
+    out.append(outcome(f"fleet_cpu_per_tank_sample[{fl['tanks']}]", f"CPU per tank-sample, {fl['tanks']} tanks "
                         "(issue 22: 1 000 tanks on 2 cores)", fl["cpu_per_tank_sample_ms"], "<=", FLEET_CPU_TARGET_MS,
                         "ms", "fleet.cpu_per_tank_sample_ms", primary=False))
     if "opcua" in ros:
-        from bench.opcua_bench import target
-
-        out += target(ros["opcua"])
+        out += opcua_target(ros["opcua"])
     return out
 
 
@@ -361,12 +257,8 @@ def markdown_lines(ros: dict) -> list[str]:
                   f"| watcher (in the fleet a process of its own) | {cost['watcher_ms']:.3f} |",
                   f"| **process total (profiled)** | **{cost['cpu_per_tank_sample_ms']:.3f}** |"]
     if "live" in ros:
-        from bench import live_bench
-
-        lines += ["", *live_bench.markdown_lines(ros["live"])]
+        lines += ["", *live_lines(ros["live"])]
     if "tls_loop" in ros:
-        from bench.tls_bench import markdown_lines as tls_lines
-
         lines += ["", *tls_lines(ros["tls_loop"])]
     return lines + [""]
 

@@ -21,8 +21,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.ros_bench import (
-    DOMAIN_BASE, LATENCY_SAMPLE_TIME, NODE_MODULES, Observer, _distribution, _params_file, _stop, loop_latencies)
+from bench.ros_support import (
+    DOMAIN_BASE, LATENCY_SAMPLE_TIME, NODE_MODULES, Observer, distribution, params_file, stop_nodes)
+from tank_bringup_scripts.latency import judge_latencies
 
 #: Wall seconds measured per transport, after WARMUP.
 DURATION, WARMUP = 30.0, 8.0
@@ -91,7 +92,7 @@ def _loop(here, there, work: Path) -> dict:
     """One loop: ``here(slot)`` and ``there(slot)`` are the environments of the processes of
     this host (slot 0: the observer, through os.environ while it starts; 1: the plant) and of
     the other host (1, 2, 3: the reference publisher, the estimator, the controller)."""
-    params = ["--params-file", str(_params_file(work, LATENCY_SAMPLE_TIME))]
+    params = ["--params-file", str(params_file(work, LATENCY_SAMPLE_TIME))]
     processes = []
     with _environment(here(0)):
         observer = Observer(DOMAIN, ["/tank"])
@@ -109,12 +110,13 @@ def _loop(here, there, work: Path) -> dict:
         window_end = time.time()
         observer.spin_for(LATENCY_SAMPLE_TIME)
     finally:
-        _stop(processes)
+        stop_nodes(processes)
         observer.close()
     published = observer.published["/tank"]
     levels = [t for t in published["level"] if t <= window_end]
-    latencies, missed = loop_latencies(levels, published["inlet_flow"], LATENCY_SAMPLE_TIME / 2)
-    return {"samples": len(levels), "missed_deadlines": missed, "latency_s": _distribution(latencies)}
+    deadline = LATENCY_SAMPLE_TIME / 2
+    latencies, missed = judge_latencies(levels, published["inlet_flow"], deadline, deadline)
+    return {"samples": len(levels), "missed_deadlines": len(missed), "latency_s": distribution(latencies)}
 
 
 def measure(transport: str, work: Path) -> dict:
