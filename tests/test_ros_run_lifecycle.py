@@ -12,7 +12,7 @@ import yaml
 
 from support.processes import NodeProcess
 
-pytestmark = [pytest.mark.ros, pytest.mark.realtime]
+pytestmark = [pytest.mark.ros]  # a lockstep run: no wall-clock deadline but its generous 60 s
 
 
 def test_run_reports_a_failed_configure_and_stops(ros_env, tmp_path):
