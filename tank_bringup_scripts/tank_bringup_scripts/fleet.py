@@ -323,12 +323,9 @@ def watch_qos():
     in its process and 0.36 in each child and saturated the machine; best effort, 0.06 cores
     in all (docs/fleet.md). A message lost on its way to the watcher counts as a missed
     sample, so the judgement stays strict."""
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from tank_plant.ros.names import OBSERVER_QOS
 
-    from tank_plant.ros.names import DATA_QOS
-
-    return QoSProfile(history=DATA_QOS.history, depth=DATA_QOS.depth, reliability=ReliabilityPolicy.BEST_EFFORT,
-                      durability=DATA_QOS.durability)
+    return OBSERVER_QOS
 
 
 class Watcher:

@@ -45,7 +45,7 @@ from foxglove.websocket import Capability, Parameter as FoxgloveParameter, Statu
 from rcl_interfaces.srv import GetParameters, SetParameters
 from rclpy.node import Node
 from rclpy.parameter import Parameter, parameter_value_to_python
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile
 from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock as ClockMsg
 
@@ -57,7 +57,7 @@ from tank_mpc.reference import trajectory_profile
 from tank_mpc.settings import load_mpc_settings
 from tank_plant.ros.diagnostics import diagnostic_array, diagnostic_status
 from tank_plant.ros.names import (
-    CLOCK_SUBSCRIPTION_QOS, DATA_QOS, LATCHED_QOS, STACK_TOPICS, Topics, message_class,
+    CLOCK_SUBSCRIPTION_QOS, DATA_QOS, LATCHED_QOS, OBSERVER_QOS, STACK_TOPICS, Topics, message_class,
 )
 from tank_plant.ros.parameters import declare_tank_parameters
 from tank_plant.ros.runner import EXECUTORS, run_node
@@ -76,11 +76,9 @@ BACKLOG = 1024
 EXECUTOR = "events"
 
 
-#: The view's subscriptions of sample data: best effort, so that the loop's writers neither keep
-#: samples for the view nor exchange heartbeats and acknowledgements with it (a starved view loses
-#: a sample, the loop loses nothing; the fleet's live process: 29.6 % of a core against 44.8 %).
-VIEW_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=DATA_QOS.depth, reliability=ReliabilityPolicy.BEST_EFFORT,
-                      durability=DurabilityPolicy.VOLATILE)
+#: The view's subscriptions of sample data: the observers' best-effort profile (the fleet's live
+#: process: 29.6 % of a core against 44.8 % with reliable ones).
+VIEW_QOS = OBSERVER_QOS
 
 
 def view_qos(offered: QoSProfile) -> QoSProfile:

@@ -37,6 +37,11 @@ class Topics:
 #: subscriber such as the recorder loses nothing when the stack runs faster than real time.
 DATA_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
+#: An observer's subscriptions of sample data (the live view, the fleet's watcher): DATA_QOS but
+#: best effort, so that the loop's writers neither keep samples for it nor exchange heartbeats
+#: and acknowledgements with it (a starved observer loses a sample, the loop loses nothing).
+OBSERVER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=DATA_QOS.depth,
+                          reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
 #: Reference and mode: latched like a parameter (transient local, the last value).
 LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
