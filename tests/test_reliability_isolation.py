@@ -84,8 +84,8 @@ def test_both_profiles_have_the_same_discovery_and_writer_settings():
 
 
 def _run(env, tmp_path, *options: str) -> NodeProcess:
-    """The run script (lockstep) with the discovery range and profile left to it (removed from
-    its environment), until stopped."""
+    """The run script (lockstep, unless ``options`` say otherwise) with the discovery range and
+    profile left to it (removed from its environment), until stopped."""
     env = {k: v for k, v in env.items() if k not in discovery_environment(network=False)}
     return NodeProcess([sys.executable, "-m", "tank_bringup_scripts.run", "--duration", "1000000", "--quiet",
                         "--domain-id", env["ROS_DOMAIN_ID"], *options], env, tmp_path / "run.log")
@@ -93,8 +93,9 @@ def _run(env, tmp_path, *options: str) -> NodeProcess:
 
 def _check_untouched(inside: Probe) -> None:
     """In the stack's domain: only the controller publishes inlet_flow, and the flow the plant
-    applies from each sample on is the controller's command of that sample (lockstep),
-    nothing else (matched on the sample times of both nodes' /diagnostics)."""
+    applies from each sample on is the controller's command of that sample (in lockstep; at
+    ATTACK_RATE, the command reaches the plant within T_s / ATTACK_RATE), nothing else
+    (matched on the sample times of both nodes' /diagnostics)."""
     publishers = {i.node_name for i in inside.node.get_publishers_info_by_topic("/tank/inlet_flow")}
     assert publishers <= {"controller", "same_domain_control"}, publishers
     plant = {round(float(s["sim_time_s"]) / T_S): float(s["inlet_flow_m3s"]) for s in inside.statuses("/tank/plant")}
@@ -195,6 +196,10 @@ INTRUDER_LIFE = 20.0
 STACK_START = 120.0
 #: Wall seconds between two looks at the graph of a stack's domain while an intruder lives.
 GRAPH_POLL = 0.25
+#: The attacked stacks run accelerated at this real-time factor (T_s / ATTACK_RATE = 0.4 s a
+#: sample): the attack is a wall-clock window, and three lockstep stacks running flat out
+#: through it took 55 CPU-s in 48 s from the real-time tests beside it.
+ATTACK_RATE = 5.0
 
 INTRUDER = r"""
 import signal, time
@@ -260,7 +265,8 @@ class Attack:
         self.intruder_start = time.monotonic()
 
     def start_stack(self) -> None:
-        self.run = _run(self.env, self.logdir, *(["--network-discovery"] if self.network else []))
+        self.run = _run(self.env, self.logdir, "--clock", "accelerated", "--rate", f"{ATTACK_RATE:g}",
+                        *(["--network-discovery"] if self.network else []))
         self.inside = Probe(self.env, name="observer")
         self.inside.subscribe("/diagnostics", DiagnosticArray)
         self.inside.subscribe("/tank/applied_inlet_flow", Float64)
@@ -314,12 +320,12 @@ def attacks(tmp_path_factory):
         runs = {name: Attack(base / name, netns, here, network=name == "network") for name in ("before", "after", "network")}
         try:
             runs["before"].start_intruder()
-            for attack in runs.values():
+            for attack in runs.values():  # one after the other: no start-up of 15 processes at once
                 attack.start_stack()
-            deadline = time.monotonic() + STACK_START
-            while not all(a.flowing() for a in runs.values()):
-                assert time.monotonic() < deadline, f"timed out after {STACK_START} s waiting for the stacks' flows"
-                time.sleep(0.05)
+                deadline = time.monotonic() + STACK_START
+                while not attack.flowing():
+                    assert time.monotonic() < deadline, f"timed out after {STACK_START} s waiting for the stack's flows"
+                    time.sleep(0.05)
             for name in ("after", "network"):
                 runs[name].start_intruder()
 
@@ -346,6 +352,7 @@ def attacks(tmp_path_factory):
 
 
 @pytest.mark.realtime
+@pytest.mark.window
 @pytest.mark.skipif(bool(cannot_make_netns()), reason=cannot_make_netns() or "ok")
 @pytest.mark.parametrize("case", ["before", "after"])
 def test_intruder_on_another_host_matches_nothing_of_the_stack(attacks, case):
@@ -365,6 +372,7 @@ def test_intruder_on_another_host_matches_nothing_of_the_stack(attacks, case):
 
 
 @pytest.mark.realtime
+@pytest.mark.window
 @pytest.mark.skipif(bool(cannot_make_netns()), reason=cannot_make_netns() or "ok")
 def test_same_intruder_reaches_a_stack_with_network_discovery(attacks):
     """The control: the same intruder does reach a stack started with --network-discovery, both
