@@ -71,7 +71,7 @@ NODE_GROUPS = {
     "controllers": ("reference_publisher", "controller"),
 }
 ALL_NODES, NO_NODES = "all", "none"
-#: The order in which each child builds its nodes: all tanks' nodes of one kind, the plants last.
+#: The order in which each child builds one tank's nodes (tank by tank): the plant last.
 NODE_ORDER = ("reference_publisher", "estimator", "controller", "plant")
 EXECUTORS = ("events", "single")
 #: Default number of children: one per core, but none for fewer than this many tanks (on this
@@ -153,9 +153,10 @@ def partition(tanks: int, processes: int) -> list[range]:
 # -- the child: several tanks' nodes in one executor ------------------------------------------
 
 def node_factories(tanks: Iterable[int], kinds: Sequence[str], mode: str, parameter_services: bool = False) -> list:
-    """One factory per node: each tank's nodes of ``kinds`` in its namespace, kind by kind and
-    the plants last, so that every plant starts its clock just before the executor spins (a
-    plant built while the other tanks' nodes are built would go without commands meanwhile).
+    """One factory per node: each tank's nodes of ``kinds`` in its namespace, tank by tank, each
+    tank's plant after its other nodes. The child's executor spins while it builds
+    (:func:`tank_plant.ros.runner.run_nodes`), so a tank runs its loop from the moment its
+    plant exists while the next tanks are built.
 
     Without ``parameter_services`` the nodes have no parameter services, no /rosout publisher
     and no type description service (their log goes to the child's log file): 7 services and
@@ -188,7 +189,7 @@ def node_factories(tanks: Iterable[int], kinds: Sequence[str], mode: str, parame
                 own.setdefault(kind, {})["enable_communication_interface"] = False
     return [partial(classes[kind], namespace=namespace(tank), parameter_overrides=overrides.get(kind, []) + lean,
                     **options, **own.get(kind, {}))
-            for kind in NODE_ORDER if kind in kinds for tank in tanks]
+            for tank in tanks for kind in NODE_ORDER if kind in kinds]
 
 
 def executor_class(name: str):

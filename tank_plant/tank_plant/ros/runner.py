@@ -88,12 +88,58 @@ DRAIN_IDLE = 0.2
 DRAIN_LIMIT = 3.0
 
 
+class _Builder:
+    """Creates the nodes of ``factories`` one at a time inside the executor, each added to it at
+    once: the first one here, the others each from one call of a timer of period 0 on the first
+    node. What became due while a node was being built (a sample, a message) is handled before
+    the next one is built (the EventsExecutor queues the timer's next call behind it), so
+    no node waits for its executor while the others are built: a fleet child that built its
+    700 nodes first and spun then left the plants built first up to 80 s without an executor
+    and swamped itself with their backlog. An exception of a factory is raised by
+    :meth:`check`, in the executor's loop."""
+
+    def __init__(self, factories: list[Callable[[], Node]], executor: Executor, nodes: list[Node]) -> None:
+        self.factories, self.executor, self.nodes = iter(factories), executor, nodes
+        self.error: Exception | None = None
+        self.timer = None
+        if self._build() and len(factories) > 1:
+            self.timer = nodes[0].create_timer(0.0, self._next)
+        self.check()
+
+    def _build(self) -> bool:
+        """Create the next node and add it to the executor; False once there is none (or it failed)."""
+        factory = next(self.factories, None)
+        if factory is None:
+            return False
+        try:
+            node = factory()
+        except Exception as exc:  # noqa: BLE001 - raised by check(), outside the executor's callback
+            self.error = exc
+            return False
+        self.nodes.append(node)
+        self.executor.add_node(node)
+        return True
+
+    def _next(self) -> None:
+        if not self._build():
+            self.timer.cancel()
+
+    def check(self) -> None:
+        """Raise a factory's exception; once every node is built, remove the timer."""
+        if self.error is not None:
+            raise self.error
+        if self.timer is not None and self.timer.is_canceled():
+            self.nodes[0].destroy_timer(self.timer)
+            self.timer = None
+
+
 def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = None,
               drain: Callable[[Node], int] | None = None,
               executor_class: Callable[[], Executor] | None = None) -> int:
     """Create the nodes, compose them in one executor (``executor_class()``, default: the
     process's ``--executor`` option, see :func:`executor_option`), spin until Ctrl-C,
-    SIGTERM or shutdown.
+    SIGTERM or shutdown. The executor spins while the nodes are built, each node from the
+    moment it exists (:class:`_Builder`).
 
     Spins with a short timeout so that a signal always ends the loop, after the callback
     in progress (a signal is never raised inside a callback, where rclpy's EventsExecutor
@@ -127,14 +173,12 @@ def run_nodes(factories: Iterable[Callable[[], Node]], args: list[str] | None = 
     executor: Executor | None = None
     code = 0
     try:
-        for factory in factories:
-            nodes.append(factory())
         executor = executor_class()
-        for node in nodes:
-            executor.add_node(node)
         catch_signals()  # again: an executor may install handlers of its own
+        builder = _Builder(factories, executor, nodes)
         while rclpy.ok() and not deferred:
             executor.spin_once(timeout_sec=0.1)
+            builder.check()
         if deferred:
             raise KeyboardInterrupt
     except (KeyboardInterrupt, ExternalShutdownException):
