@@ -228,3 +228,25 @@ def test_ltv_offset_free_with_the_ekf(config):
         assert abs(r.level[k] - level) <= 1e-3, (k, r.level[k])
     assert r.disturbance_estimate[-1] == pytest.approx(-0.005, abs=1e-6)
     assert r.inlet_flow[-1] - 0.005 == pytest.approx(params.k_v * math.sqrt(r.level[-1]), abs=1e-6)
+
+
+def test_ltvs_built_alike_share_their_qp_data_function_and_compute_as_one_built_alone(params, settings, monkeypatch):
+    """The LTV MPCs of one process built from the same params and settings share the compiled
+    QP data function (tank_mpc.compiled.load_shared), each with buffers of its own: two of them
+    solving different samples in turn give, bit for bit, the moves of one built alone."""
+    import tank_mpc.compiled as compiled_module
+
+    monkeypatch.setattr(compiled_module, "_SHARED", {})
+    first, second = LTVMPC(params, settings), LTVMPC(params, settings)
+    assert first.wait_compiled() and second.wait_compiled(), "no compiled QP data function (a C compiler?)"
+    assert second._fn.path == first._fn.path and second._fn.inputs[0] is not first._fn.inputs[0]
+    monkeypatch.setattr(compiled_module, "_SHARED", {})
+    alone = LTVMPC(params, settings)
+    rng = np.random.default_rng(7)
+    N = settings.N
+    for _ in range(15):
+        sample = (rng.uniform(0.1, 1.9), rng.uniform(0.0, 0.1), rng.uniform(-0.02, 0.02), rng.uniform(0.1, 1.9, N))
+        other = (rng.uniform(0.1, 1.9), rng.uniform(0.0, 0.1), rng.uniform(-0.02, 0.02), rng.uniform(0.1, 1.9, N))
+        got = first.solve(*sample).u
+        second.solve(*other)
+        assert got == alone.solve(*sample).u

@@ -133,3 +133,31 @@ def test_sqp_solves_nearly_empty_draining_tank_without_rescue():
         assert "rescue" not in solution.solver_status and "sqp" in solution.solver_status
         assert solution.u == pytest.approx(exact.u, abs=1e-6)
     assert sample[0][0] == pytest.approx(0.1829, abs=1e-4) and sample[0][2] == pytest.approx(-0.0393, abs=1e-4)
+
+
+def test_nmpcs_built_alike_share_their_solvers_and_compute_as_one_built_alone(monkeypatch):
+    """The NMPCs of one process built from the same inputs share the solver functions and the
+    compiled library (a fleet child builds 350 alike), each with buffers and memory of its own:
+    two of them solving different samples in turn give, bit for bit, the moves of one built
+    alone (nothing shared) on the same samples."""
+    import tank_mpc.nmpc as nmpc_module
+
+    monkeypatch.setattr(nmpc_module, "_SHARED", {})
+    first = NMPC(PARAMS, SETTINGS)
+    assert first.wait_compiled(timeout=600), "no compiled sqp solver (is there a C compiler?)"
+    second = NMPC(PARAMS, SETTINGS)
+    assert second._nlpsol is first._nlpsol and second._function is first._function
+    assert second.compiled, "the library the first one loaded, at once"
+    assert second._fn is not first._fn and second._fn.inputs[1] is not first._fn.inputs[1]
+    monkeypatch.setattr(nmpc_module, "_SHARED", {})
+    alone = NMPC(PARAMS, SETTINGS)
+    assert alone._nlpsol is not first._nlpsol and alone.wait_compiled(timeout=600)
+    assert alone.max_iterations == first.max_iterations, "the same iteration cap (an unloaded machine)"
+    samples, others = random_cold_states(20, seed=5), random_cold_states(20, seed=6)
+    for (x0, u_prev, d, r), other in zip(samples, others):
+        moves = []
+        for _ in range(2):  # cold, then warm
+            moves.append(first.solve(x0, u_prev, d, r).u)
+            second.solve(*other)
+        for expected, got in zip((alone.solve(x0, u_prev, d, r).u, alone.solve(x0, u_prev, d, r).u), moves):
+            assert got == expected

@@ -21,7 +21,8 @@ of the 15-20 us of a call of the in-process function from Python (which converts
 every argument to a CasADi matrix). ``ctypes`` releases the GIL during the call.
 :class:`InProcessFunction` offers the same buffer interface around the in-process
 function, and :func:`load_or_in_process` returns the compiled function or, without
-a compiler, that wrapper.
+a compiler, that wrapper; :func:`load_shared` does so once per process for functions
+built alike, which then share their code but not their buffers.
 """
 from __future__ import annotations
 
@@ -34,7 +35,7 @@ import subprocess
 import tempfile
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -209,11 +210,20 @@ def build(source: Source) -> CompiledFunction | None:
             built = source.directory / f"{source.name}.so"
             _compile(source, built)
             os.replace(built, source.library)
-        return CompiledFunction(source.library, source.name, source.inputs, source.outputs)
-    except (OSError, subprocess.SubprocessError, RuntimeError, AttributeError):
+        return load(source)
+    except (OSError, subprocess.SubprocessError):
         return None
     finally:
         shutil.rmtree(source.directory, ignore_errors=True)
+
+
+def load(source: Source) -> CompiledFunction | None:
+    """The library of ``source``, compiled already, loaded with buffers and memory of its own;
+    None if that failed."""
+    try:
+        return CompiledFunction(source.library, source.name, source.inputs, source.outputs)
+    except (OSError, RuntimeError, AttributeError):
+        return None
 
 
 def load_compiled(function: ca.Function) -> CompiledFunction | None:
@@ -242,4 +252,25 @@ class InProcessFunction:
 def load_or_in_process(function: ca.Function) -> CompiledFunction | InProcessFunction:
     """``function`` compiled (or found in the cache), else in-process (:func:`load_compiled`)."""
     compiled = load_compiled(function)
+    return InProcessFunction(function) if compiled is None else compiled
+
+
+#: The functions :func:`load_shared` made in this process, by key and C compiler, with their code.
+_SHARED: dict[tuple[Hashable, str | None], tuple[ca.Function, Source | None]] = {}
+
+
+def load_shared(key: Hashable, make: Callable[[], ca.Function]) -> CompiledFunction | InProcessFunction:
+    """:func:`load_or_in_process` of ``make()``, made and compiled once per ``key`` (what the
+    function is built from) in this process; after, the same function or library with buffers
+    and memory of its own (the 350 controllers of a fleet child build 350 alike)."""
+    cc = compiler()
+    known = _SHARED.get((key, cc))
+    if known is None:
+        function = make()
+        source = generate(function)
+        compiled = None if source is None else build(source)
+        _SHARED[(key, cc)] = (function, source if compiled is not None else None)
+        return InProcessFunction(function) if compiled is None else compiled
+    function, source = known
+    compiled = None if source is None else load(source)
     return InProcessFunction(function) if compiled is None else compiled

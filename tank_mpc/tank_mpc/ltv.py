@@ -56,7 +56,7 @@ import osqp
 import scipy.sparse as sp
 
 from tank_mpc.base import RecedingHorizonController
-from tank_mpc.compiled import CompiledFunction, InProcessFunction, load_or_in_process
+from tank_mpc.compiled import CompiledFunction, InProcessFunction, load_shared
 from tank_mpc.settings import MPCSettings, MPCSolution
 from tank_mpc.solver_options import osqp_options
 from tank_plant.model import TankParameters, euler_step
@@ -105,7 +105,9 @@ class LTVMPC(RecedingHorizonController):
         self._P = self._cost_matrix()
         self._A, self._iA, self._iB = self._constraint_matrix()
         self._templates()
-        self._fn: CompiledFunction | InProcessFunction = load_or_in_process(self.qp_data_function())
+        # built once per process for these params and settings (a fleet child has 350 alike)
+        self._fn: CompiledFunction | InProcessFunction = load_shared(("ltv", params, settings),
+                                                                     self.qp_data_function)
         self._data = self._fn.inputs[0]  # x_0, u_{-1}, d, r_0..r_{N-1}, the last plan
         self._r = slice(SAMPLE_DATA, SAMPLE_DATA + N)
         self._plan = self._data[SAMPLE_DATA + N:]  # a view: the plan is written in place

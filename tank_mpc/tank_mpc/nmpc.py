@@ -16,14 +16,14 @@ from __future__ import annotations
 import math
 import threading
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
 from tank_mpc.base import RecedingHorizonController
-from tank_mpc.compiled import CompiledFunction, InProcessFunction, Source, build, generate
+from tank_mpc.compiled import CompiledFunction, InProcessFunction, Source, build, compiler, generate, load
 from tank_mpc.nmpc_model import design_step
 from tank_mpc.nmpc_nlp import (
     COLD, COLD_OTHER, WARM, NLPParameters, interleaved_form, optimal_control_form, sqp_function,
@@ -45,6 +45,26 @@ MIN_ITERATIONS = 3
 BUDGET_FILL = 0.5
 #: Success threshold of the KKT residuals, as a multiple of ``nmpc.tolerance``.
 KKT_FACTOR = 10.0
+
+
+@dataclass(frozen=True)
+class _Solvers:
+    """What an NMPC builds from its solver, parameters, settings and time budget, shared by
+    the NMPCs of one process built from the same ones (a fleet child builds 350 alike): the
+    NLP's form, its solver, the iteration limit after the time-budget cap, the rescue
+    solver, the SQP solver function and its generated code (:class:`tank_mpc.compiled.Source`)."""
+
+    form: Any
+    nlpsol: ca.Function
+    max_iterations: int
+    iteration_time: float
+    rescue: ca.Function | None
+    function: ca.Function | None
+    source: Source | None
+
+
+#: The solvers of the NMPCs built in this process, by (solver, params, settings, time budget, C compiler).
+_SHARED: dict[tuple, _Solvers] = {}
 
 
 class NMPC(RecedingHorizonController):
@@ -69,12 +89,24 @@ class NMPC(RecedingHorizonController):
             self.solver_note = (f"nmpc.solver sqp serves mpc.horizon <= {SQP_MAX_HORIZON}; "
                                 f"mpc.horizon = {settings.N} is served by fatrop")
         self.time_budget = settings.time_budget(params) if time_limited else math.inf
-        self._form = (optimal_control_form if self.solver_name == "fatrop" else interleaved_form)(settings.N)
         self._p = np.concatenate((np.zeros(3 + settings.N), NLPParameters.constant(params, settings)))
-        self.max_iterations = settings.nmpc_max_iter
-        self._build_nlpsol(self.max_iterations)
-        self._cap_iterations()
-        self._build_function()
+        key = (self.solver_name, params, settings, self.time_budget, compiler())
+        shared = _SHARED.get(key)
+        if shared is None:
+            self._form = (optimal_control_form if self.solver_name == "fatrop" else interleaved_form)(settings.N)
+            self.max_iterations = settings.nmpc_max_iter
+            self._build_nlpsol(self.max_iterations)
+            self._cap_iterations()
+        else:
+            self._form, self._nlpsol = shared.form, shared.nlpsol
+            self.max_iterations, self.iteration_time = shared.max_iterations, shared.iteration_time
+            if not math.isnan(self.iteration_time):
+                self._set_sample(*self._probe_problem())  # as the cap's probe leaves it
+            self._bounds_g = [np.asarray(b, dtype=float).ravel() for b in self._form.bounds_g(self._p)]
+        self._build_function(shared)
+        if shared is None:
+            _SHARED[key] = _Solvers(self._form, self._nlpsol, self.max_iterations, self.iteration_time,
+                                    getattr(self, "_rescue", None), self._function, self._source)
         self._cold = True
         self._warm: dict[str, np.ndarray] | None = None
 
@@ -84,22 +116,35 @@ class NMPC(RecedingHorizonController):
         self._nlpsol = ca.nlpsol("nmpc", PLUGINS[self.solver_name], self._form.nlp, options)
         self._bounds_g = [np.asarray(b, dtype=float).ravel() for b in self._form.bounds_g(self._p)]
 
-    def _build_function(self) -> None:
+    def _build_function(self, shared: _Solvers | None = None) -> None:
         """For sqp: the solver function in-process, and its compiled library loaded from
-        the cache or compiled in a background thread (adopted by a later solve)."""
+        the cache or compiled in a background thread (adopted by a later solve). With
+        ``shared`` (an NMPC of this process built from the same inputs), its functions and,
+        once compiled, its library: the same code, with buffers and memory of its own."""
         self._fn: InProcessFunction | CompiledFunction | None = None
         self._compiling: threading.Thread | None = None
         self._compiled: CompiledFunction | None = None
+        self._function: ca.Function | None = None
+        self._source: Source | None = None
         if self.solver_name != "sqp":
             return
-        # The rescue of a solve that the SQP cannot finish from any start (docs/nmpc.md, "Solvers").
-        self._rescue = ca.nlpsol("nmpc_rescue", PLUGINS["ipopt"], self._form.nlp,
-                                 nmpc_solver_options("ipopt", self.settings, self.max_iterations,
-                                                     BUDGET_FILL * self.time_budget, pass_through=False))
-        function = sqp_function(self._form, self._nlpsol, KKT_FACTOR * self.settings.nmpc_tol)
+        if shared is None:
+            # The rescue of a solve that the SQP cannot finish from any start (docs/nmpc.md, "Solvers").
+            self._rescue = ca.nlpsol("nmpc_rescue", PLUGINS["ipopt"], self._form.nlp,
+                                     nmpc_solver_options("ipopt", self.settings, self.max_iterations,
+                                                         BUDGET_FILL * self.time_budget, pass_through=False))
+            function = sqp_function(self._form, self._nlpsol, KKT_FACTOR * self.settings.nmpc_tol)
+        else:
+            self._rescue, function = shared.rescue, shared.function
+        self._function = function
         self._fn = InProcessFunction(function)
         self._fn.inputs[0][:] = self._p
-        source = generate(function)
+        if shared is not None and shared.source is not None and shared.source.library.exists():
+            self._source = shared.source
+            self._compiled = load(shared.source)
+            self._adopt(self._compiled)
+            return
+        source = self._source = generate(function)
         if source is None:
             return
         if source.library.exists():

@@ -6,6 +6,8 @@ flattened with dots, exactly as ROS 2 names them (``tank.height``).
 """
 from __future__ import annotations
 
+import copy
+import functools
 import os
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
@@ -41,7 +43,8 @@ def read_parameter_file(path: str | os.PathLike[str], node_name: str | None = No
     """
     path = Path(path)
     try:
-        document = yaml.safe_load(path.read_text())
+        status = path.stat()
+        document = copy.deepcopy(_parsed(path, status.st_mtime_ns, status.st_size))
     except (OSError, yaml.YAMLError) as exc:
         raise ParameterFileError(f"{path}: cannot read parameter file: {exc}") from exc
     if not isinstance(document, Mapping):
@@ -54,6 +57,13 @@ def read_parameter_file(path: str | os.PathLike[str], node_name: str | None = No
             raise ParameterFileError(f"{path}: node entry '{node_key}' has no 'ros__parameters' mapping")
         merged.update(flatten(section["ros__parameters"] or {}))
     return merged
+
+
+@functools.lru_cache(maxsize=64)
+def _parsed(path: Path, mtime_ns: int, size: int) -> Any:
+    """The YAML document of ``path`` as of its modification time and size: parsed once per
+    process (a fleet child of 350 tanks read the same files 2 450 times, 6 ms each)."""
+    return yaml.safe_load(path.read_text())
 
 
 def read_parameter_files(paths: Iterable[str | os.PathLike[str]], node_name: str | None = None) -> dict[str, Any]:
