@@ -198,7 +198,7 @@ STACK_START = 120.0
 GRAPH_POLL = 0.25
 #: The attacked stacks run accelerated at this real-time factor (T_s / ATTACK_RATE = 0.4 s a
 #: sample): the attack is a wall-clock window, and three lockstep stacks running flat out
-#: through it took 55 CPU-s in 48 s from the real-time tests beside it.
+#: through it took 55 CPU-s in 48 s from the sessions beside it.
 ATTACK_RATE = 5.0
 
 INTRUDER = r"""
@@ -320,12 +320,12 @@ def attacks(tmp_path_factory):
         runs = {name: Attack(base / name, netns, here, network=name == "network") for name in ("before", "after", "network")}
         try:
             runs["before"].start_intruder()
-            for attack in runs.values():  # one after the other: no start-up of 15 processes at once
+            for attack in runs.values():
                 attack.start_stack()
-                deadline = time.monotonic() + STACK_START
-                while not attack.flowing():
-                    assert time.monotonic() < deadline, f"timed out after {STACK_START} s waiting for the stack's flows"
-                    time.sleep(0.05)
+            deadline = time.monotonic() + STACK_START
+            while not all(a.flowing() for a in runs.values()):
+                assert time.monotonic() < deadline, f"timed out after {STACK_START} s waiting for the stacks' flows"
+                time.sleep(0.05)
             for name in ("after", "network"):
                 runs[name].start_intruder()
 
@@ -352,7 +352,6 @@ def attacks(tmp_path_factory):
 
 
 @pytest.mark.realtime
-@pytest.mark.window
 @pytest.mark.skipif(bool(cannot_make_netns()), reason=cannot_make_netns() or "ok")
 @pytest.mark.parametrize("case", ["before", "after"])
 def test_intruder_on_another_host_matches_nothing_of_the_stack(attacks, case):
@@ -372,7 +371,6 @@ def test_intruder_on_another_host_matches_nothing_of_the_stack(attacks, case):
 
 
 @pytest.mark.realtime
-@pytest.mark.window
 @pytest.mark.skipif(bool(cannot_make_netns()), reason=cannot_make_netns() or "ok")
 def test_same_intruder_reaches_a_stack_with_network_discovery(attacks):
     """The control: the same intruder does reach a stack started with --network-discovery, both
