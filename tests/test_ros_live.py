@@ -3,7 +3,8 @@ test itself): the channels and their ros2msg schemas are advertised; in a 200-sa
 run the values decoded with the advertised schemas equal the bag's, sample for sample; with
 ``--allow-control`` a client setpoint and a parameter take effect (seen on /diagnostics),
 without it both are refused; bad client input is refused with a status message and changes
-nothing; the live process yields to the loop (SCHED_IDLE)."""
+nothing; the live process yields to the loop (SCHED_IDLE) and, on wall time, forwards a sample
+only after its flow."""
 from __future__ import annotations
 
 import contextlib
@@ -14,8 +15,10 @@ import time
 
 import psutil
 import pytest
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 from rclpy.serialization import serialize_message
+from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
 from support.bags import PER_SAMPLE, read_mcap
@@ -247,25 +250,40 @@ def test_the_view_yields_to_the_loop(ros_env, tmp_path):
 FLEET_TANKS, FLEET_MESSAGES, FLEET_RATE, CPU_PER_MESSAGE = 100, 200, 50.0, 3e-3
 
 
-def test_a_fleet_view_costs_little_cpu_per_message(ros_env, tmp_path):
-    """A 100-tank view: sample data subscribed best effort, little CPU per message."""
+@contextlib.contextmanager
+def live_alone(env, tmp_path, namespaces: list[str], topics: list[str], *ros_args: str):
+    """The live node alone, bridging ``namespaces`` (``ros_args`` after ``--ros-args``), a client
+    subscribed to ``topics`` and a probe; the node must still run at the end."""
     port = free_port()
-    namespaces = [f"/tank{i}" for i in range(1, FLEET_TANKS + 1)]
     live = NodeProcess([sys.executable, "-m", "tank_bringup_scripts.live", "--namespace", *namespaces, "--port",
-                        str(port)], ros_env, tmp_path / "live.log")
+                        str(port), *(["--ros-args", *ros_args] if ros_args else [])], env, tmp_path / "live.log")
     probe = client = None
     try:
         client = FoxgloveClient(f"ws://127.0.0.1:{port}", timeout=90)
-        topics = [f"{ns}/level" for ns in namespaces[::10]]
         client.wait_channels(topics, timeout=60)
         client.subscribe(topics)
-        probe = Probe(ros_env)
+        probe = Probe(env)
+        yield live, client, probe
+        assert live.alive()
+    finally:
+        if probe is not None:
+            probe.close()
+        if client is not None:
+            client.close()
+        live.stop()
+
+
+def test_a_fleet_view_costs_little_cpu_per_message(ros_env, tmp_path):
+    """A 100-tank view: sample data subscribed best effort, little CPU per message."""
+    namespaces = [f"/tank{i}" for i in range(1, FLEET_TANKS + 1)]
+    topics = [f"{ns}/level" for ns in namespaces[::10]]
+    with live_alone(ros_env, tmp_path, namespaces, topics) as (live, client, probe):
         publishers = [probe.publisher(topic, Float64) for topic in topics]
         wait_for(lambda: all(p.get_subscription_count() >= 1 for p in publishers), 60, "the live node's subscriptions")
         # the view subscribes to sample data best effort (no heartbeats nor acknowledgements with the loop's
-        # writers), to latched topics as their publishers offer them
+        # writers), to latched topics as their publishers offer them (on wall time from its node live_held)
         qos = {name: [i.qos_profile for i in probe.node.get_subscriptions_info_by_topic(f"{namespaces[0]}/{name}")
-                      if i.node_name == "live"] for name in ("level", "setpoint")}
+                      if i.node_name in ("live", "live_held")] for name in ("level", "setpoint")}
         assert [(q.reliability, q.durability) for q in qos["level"]] == [
             (ReliabilityPolicy.BEST_EFFORT, DurabilityPolicy.VOLATILE)], qos
         assert [(q.reliability, q.durability) for q in qos["setpoint"]] == [
@@ -281,14 +299,52 @@ def test_a_fleet_view_costs_little_cpu_per_message(ros_env, tmp_path):
                  "every level through the server")
         after = process.cpu_times()
         cpu = (after.user + after.system) - (before.user + before.system)
-        assert live.alive()
-    finally:
-        if probe is not None:
-            probe.close()
-        if client is not None:
-            client.close()
-        live.stop()
     got = sorted(m.data for t in topics for _, m in client.decoded(t))
     assert got == [-1.0, *map(float, range(FLEET_MESSAGES))]
     print(f"{FLEET_TANKS} tanks bridged: {cpu / FLEET_MESSAGES * 1e3:.3f} ms of CPU per message")
     assert cpu / FLEET_MESSAGES < CPU_PER_MESSAGE
+
+
+#: The wall-time forwarding test: samples of one tank at this pace [s], its flow FLOW_AFTER s after its
+#: level (as a controller's comes a few ms after it), and the live node's sample time [s].
+PACE, FLOW_AFTER, VIEW_SAMPLE_TIME, PACED_SAMPLES = 0.1, 0.03, 1.0, 20
+
+
+def test_on_wall_time_a_sample_reaches_the_clients_after_its_flow(ros_env, tmp_path):
+    """The view does nothing during a tank's sample: each level and estimate reaches a client only
+    after the flow of its sample was published (at arrival it took a few ms: before the flow),
+    every one of them, in order; a tank without flows and /diagnostics still come through."""
+    topics = [f"{NS}/level", f"{NS}/state_estimate", f"{NS}/inlet_flow", "/quiet/level", "/diagnostics"]
+    with live_alone(ros_env, tmp_path, [NS, "/quiet"], topics, "-p", f"sample_time:={VIEW_SAMPLE_TIME}") as (
+            _, client, probe):
+        level, estimate, flow, quiet, diagnostics = publishers = [
+            probe.publisher(f"{NS}/level", Float64), probe.publisher(f"{NS}/state_estimate", JointState),
+            probe.publisher(f"{NS}/inlet_flow", Float64), probe.publisher("/quiet/level", Float64),
+            probe.publisher("/diagnostics", DiagnosticArray)]
+        wait_for(lambda: all(p.get_subscription_count() >= 1 for p in publishers), 60, "the live node's subscriptions")
+        flow.publish(Float64(data=-1.0))  # through: the client's subscriptions are in force
+        wait_for(lambda: client.decoded(f"{NS}/inlet_flow"), 30, "a first flow through the server")
+        flows_published = []
+        for k in range(PACED_SAMPLES):
+            level.publish(Float64(data=float(k)))
+            estimate.publish(JointState(name=["h"], position=[float(k)]))
+            time.sleep(FLOW_AFTER)  # the pace of a sample: its flow comes after its level, not a wait for anything
+            flows_published.append(time.time())
+            flow.publish(Float64(data=float(k)))
+            time.sleep(PACE - FLOW_AFTER)
+        quiet.publish(Float64(data=7.0))
+        diagnostics.publish(DiagnosticArray(status=[DiagnosticStatus(name="probe", message="hello")]))
+        wait_for(lambda: len(client.decoded(f"{NS}/level")) >= PACED_SAMPLES and client.decoded("/quiet/level")
+                 and any(s.name == "probe" for _, m in client.decoded("/diagnostics") for s in m.status),
+                 30, "every level, the quiet tank's level and the probe's status through the server")
+    assert [m.data for _, m in client.decoded(f"{NS}/level")] == list(map(float, range(PACED_SAMPLES)))
+    assert [list(m.position) for _, m in client.decoded(f"{NS}/state_estimate")] == [[float(k)] for k in
+                                                                                    range(PACED_SAMPLES)]
+    assert [m.data for _, m in client.decoded("/quiet/level")] == [7.0]
+    for topic in (f"{NS}/level", f"{NS}/state_estimate"):
+        early = [(k, round(flow_at - came, 4)) for k, (came, flow_at) in
+                 enumerate(zip(client.arrivals(topic), flows_published)) if came < flow_at]
+        assert not early, f"{topic}: (sample, s before its flow) of those that reached the client first: {early}"
+    lags = [came - flow_at for came, flow_at in zip(client.arrivals(f"{NS}/level"), flows_published)]
+    print(f"{PACED_SAMPLES} samples: each level reached the client {min(lags) * 1e3:.1f} to "
+          f"{max(lags) * 1e3:.1f} ms after its flow was published")

@@ -25,8 +25,14 @@ thread: rclpy's, Fast DDS's, the SDK's), so that it gets a core only when the lo
 leave one free (:func:`yield_to_the_loop`); it subscribes to sample data best effort
 (:data:`VIEW_QOS`); and it spins in rclpy's EventsExecutor, which dispatches each message from
 C++, where the SingleThreadedExecutor rebuilds its wait set of every subscription in Python at
-each message (11 per tank: 0.8 ms of CPU a message for one tank, tens of ms for 100).
-bench/live_results.md has the figures.
+each message (11 per tank: 0.8 ms of CPU a message for one tank, tens of ms for 100). On wall
+time it does nothing at all during the loop's sample (``--forward after-flow``, the default):
+it holds a tank's messages in the middleware, on subscriptions of a node of its own that no
+executor spins (``live_held``), and a thread of its own takes and forwards them together after
+the tank's flow (:mod:`tank_bringup_scripts.live_forwarding`), so that neither its threads nor
+its clients' wake while the loop's level, estimate and flow are on their way; on sim time
+(nothing waits on the wall clock) and with ``--forward at-arrival`` each message is forwarded
+as it arrives. bench/live_results.md has the figures.
 """
 from __future__ import annotations
 
@@ -51,6 +57,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 
 from tank_bringup_scripts.client_input import ClientState, advertised_command, check_levels, check_size, RATE
 from tank_bringup_scripts.faceplate import FaceplateServer
+from tank_bringup_scripts.live_forwarding import ForwardSchedule
 from tank_bringup_scripts.live_options import DEFAULT_PORT
 from tank_bringup_scripts.ros2msg import schema_text
 from tank_mpc.reference import trajectory_profile
@@ -74,6 +81,10 @@ FORGET_AFTER = 10.0
 BACKLOG = 1024
 #: The executor the node spins in (a key of tank_plant.ros.runner.EXECUTORS).
 EXECUTOR = "events"
+#: When the view forwards on wall time (``--forward``): after each tank's flow, or at each
+#: message's arrival (as it did before; sim time always).
+FORWARDS = ("after-flow", "at-arrival")
+FORWARD = FORWARDS[0]
 
 
 #: The view's subscriptions of sample data: the observers' best-effort profile (the fleet's live
@@ -106,12 +117,30 @@ class LiveNode(Node):
         self.namespaces = options.namespace
         self.sim_time = bool(self.get_parameter("use_sim_time").value)
         self.channels: dict[str, foxglove.Channel] = {}
+        hold = not self.sim_time and options.forward == "after-flow"
+        self.held_node = Node(f"{self.get_name()}_held", context=self.context, start_parameter_services=False,
+                              enable_rosout=False) if hold else None
+        #: Per tank (and None: /diagnostics, forwarded with every tank), the held subscriptions and their channels.
+        self._held: dict[str | None, list[tuple]] = {}
         for topic, type_name, qos in bridged_topics(self.namespaces):
             schema = foxglove.Schema(name=type_name, encoding="ros2msg", data=schema_text(type_name).encode())
             channel = foxglove.Channel(topic, schema=schema, message_encoding="cdr")
             self.channels[topic] = channel
-            self.create_subscription(message_class(type_name), topic, self._forward(channel), view_qos(qos),
-                                     raw=True)
+            ns, _, name = topic.rpartition("/")
+            ns = ns if ns in self.namespaces else None
+            if hold and name != Topics.INLET_FLOW:
+                subscription = self.held_node.create_subscription(
+                    message_class(type_name), topic, self._forward(channel), view_qos(qos), raw=True)
+                self._held.setdefault(ns, []).append((subscription, channel))
+            else:
+                callback = self._forward_flow(channel, ns) if hold else self._forward(channel)
+                self.create_subscription(message_class(type_name), topic, callback, view_qos(qos), raw=True)
+        self._schedule = ForwardSchedule(self.namespaces, self.tank.T_s, time.monotonic())
+        self._schedule_changed = threading.Condition()
+        self._stopping = False
+        self._forwarder = threading.Thread(target=self._forward_held, name="live_forward", daemon=True)
+        if hold:
+            self._forwarder.start()
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, Topics.DIAGNOSTICS, DATA_QOS)
         self.command_publishers = {}
         self.parameter_clients = {}
@@ -158,6 +187,36 @@ class LiveNode(Node):
         def forward(data: bytes) -> None:
             channel.log(data, log_time=self._now_ns())
         return forward
+
+    def _forward_flow(self, channel: foxglove.Channel, namespace: str) -> Callable[[bytes], None]:
+        """A tank's flow: forwarded, and the tank's held messages due (:class:`ForwardSchedule`)."""
+        def forward(data: bytes) -> None:
+            channel.log(data, log_time=self._now_ns())
+            with self._schedule_changed:
+                self._schedule.flow(namespace, time.monotonic())
+                self._schedule_changed.notify()
+        return forward
+
+    def _forward_held(self) -> None:
+        """The forwarding thread: each due tank's held messages (and /diagnostics'), as they were
+        received, each logged at its arrival time."""
+        while True:
+            with self._schedule_changed:
+                while not self._stopping and not (due := self._schedule.due(time.monotonic())):
+                    self._schedule_changed.wait(max(self._schedule.next_time() - time.monotonic(), 0.0))
+                if self._stopping:
+                    return
+            for ns in (*due, None):
+                for subscription, channel in self._held.get(ns, ()):
+                    while (taken := self._take(subscription)) is not None:
+                        data, info = taken
+                        channel.log(data, log_time=info["received_timestamp"])
+
+    @staticmethod
+    def _take(subscription):
+        """The oldest held message of ``subscription`` and its info, or None (as rclpy's executors take)."""
+        with subscription.handle:
+            return subscription.handle.take_message(subscription.msg_type, subscription.raw)
 
     def _on_clock(self, msg: ClockMsg) -> None:
         self.server.broadcast_time(msg.clock.sec * 1_000_000_000 + msg.clock.nanosec)
@@ -287,6 +346,13 @@ class LiveNode(Node):
         return self.get_parameters([p.name for p in parameters])
 
     def destroy_node(self) -> None:
+        with self._schedule_changed:
+            self._stopping = True
+            self._schedule_changed.notify()
+        if self._forwarder.is_alive():
+            self._forwarder.join()
+        if self.held_node is not None:
+            self.held_node.destroy_node()
         self.faceplate.stop()
         self.server.stop()
         super().destroy_node()
@@ -327,6 +393,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--tls-key", help="PEM private key of --tls-cert")
     parser.add_argument("--executor", choices=EXECUTORS, default=EXECUTOR,
                         help=f"rclpy executor (default {EXECUTOR}: see the module's docstring)")
+    parser.add_argument("--forward", choices=FORWARDS, default=FORWARD,
+                        help=f"on wall time, forward a tank's messages after its flow or at their arrival (default "
+                             f"{FORWARD}: see the module's docstring)")
     return parser
 
 

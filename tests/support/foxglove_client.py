@@ -43,6 +43,7 @@ class FoxgloveClient:
         self.lock = threading.Lock()
         self.json: list[dict[str, Any]] = []
         self.data: list[tuple[int, int, bytes]] = []  # (subscription id, log time ns, payload)
+        self.arrived: list[float] = []  # when each of self.data came [s, system clock]
         self.times: list[int] = []
         self.channels: dict[int, dict[str, Any]] = {}
         self.closed = False
@@ -64,6 +65,7 @@ class FoxgloveClient:
                     elif frame[0] == MESSAGE_DATA:
                         sub, log_time = struct.unpack_from("<IQ", frame, 1)
                         self.data.append((sub, log_time, bytes(frame[13:])))
+                        self.arrived.append(time.time())
                     elif frame[0] == TIME:
                         self.times.append(struct.unpack_from("<Q", frame, 1)[0])
         except ConnectionClosed:
@@ -98,6 +100,12 @@ class FoxgloveClient:
         with self.lock:
             data = [(t, payload) for sub, t, payload in self.data if sub == channel["id"]]
         return [(t, self._decoders[name](payload)) for t, payload in data]
+
+    def arrivals(self, topic: str) -> list[float]:
+        """When each message of ``topic`` came to this client [s, system clock], in order."""
+        channel_id = self.channel(topic)["id"]
+        with self.lock:
+            return [t for (sub, _, _), t in zip(self.data, self.arrived) if sub == channel_id]
 
     # -- what goes ------------------------------------------------------------------------------
     def send(self, message: dict[str, Any] | str | bytes) -> None:
