@@ -1,7 +1,9 @@
 """The live server's cost (``make bench``, ``python -m bench.live_bench``): the real-time loop's
 latency p99 with the live server and three WebSocket clients attached against without, in the
-same run (the stack keeps running, the server and the clients come in the second window), and
-the live process's CPU at T_s = 2 s for one tank and for the 100-tank fleet."""
+same run (the stack keeps running; the server and the clients come and go with the windows,
+interleaved, REPEAT cycles of them), with a bootstrap interval of the difference over the
+cycles and the machine's load in each window; and the live process's CPU at T_s = 2 s for one
+tank and for the 100-tank fleet."""
 from __future__ import annotations
 
 import argparse
@@ -21,11 +23,15 @@ from bench.ros_support import (
     start_node, stop_nodes,
 )
 from tank_bringup_scripts.latency import judge_latencies
-from tank_bringup_scripts.live import EXECUTOR
+from tank_bringup_scripts.live import EXECUTOR, FORWARD
 from tank_plant.ros.runner import EXECUTORS
 
-#: Wall seconds of each latency window, and how many times a run goes through its windows.
-WINDOW, REPEAT = 30.0, 3
+#: Wall seconds of each latency window, and how many times a run goes through its windows (its
+#: cycles): 11 cycles of "without with" give each state 2750 samples at T_s = 0.1 s, the p99 the
+#: 28th largest, in about 11.5 minutes (start-up and stop of the server included).
+WINDOW, REPEAT = 25.0, 11
+#: Resamples of the cycles for the interval of a p99 difference, its level, and the generator's seed.
+BOOTSTRAP, CONFIDENCE, SEED = 2000, 0.95, 20
 #: The key of a window's raw samples, until they are pooled.
 HOPS = "_samples"
 CLIENTS = 3
@@ -38,16 +44,20 @@ LATENCY_EXTRA_TARGET = 0.5e-3
 DOMAIN = DOMAIN_BASE + 20
 
 
-#: The states of the live bench's latency windows: the live server's scheduling policy and
-#: executor (None: not running) and its clients' policy (None: not running). ``with`` is the
-#: server as ``run --live`` starts it (SCHED_IDLE, the EventsExecutor: see
-#: :mod:`tank_bringup_scripts.live`) with the clients, which stand for the operators' machines,
-#: idle too; ``old`` is the server as it was before it yielded (the loop's policy, the
+#: The states of the live bench's latency windows: the live server's scheduling policy, executor
+#: and forwarding (None: not running) and its clients' policy (None: not running). ``with`` is the
+#: server as ``run --live`` starts it (SCHED_IDLE, the EventsExecutor, forwarding after each flow:
+#: see :mod:`tank_bringup_scripts.live`) with the clients, which stand for the operators'
+#: machines, idle too; ``with-at-arrival`` is it forwarding each message as it arrives (as
+#: before); ``old`` is the server as it was before it yielded (the loop's policy, the
 #: SingleThreadedExecutor), clients likewise; the others take one change at a time.
-STATES = {"without": (None, None), "old": (("normal", "single"), "normal"), "server": (("idle", "events"), None),
-          "with": (("idle", "events"), "idle"), "with-clients-normal": (("idle", "events"), "normal"),
-          "events-normal": (("normal", "events"), "normal"), "single-idle": (("idle", "single"), "normal"),
-          "with-one-cpu": (("idle-last-cpu", "events"), "idle-last-cpu")}
+STATES = {"without": (None, None), "old": (("normal", "single", "at-arrival"), "normal"),
+          "server": (("idle", "events", FORWARD), None), "with": (("idle", "events", FORWARD), "idle"),
+          "with-at-arrival": (("idle", "events", "at-arrival"), "idle"),
+          "with-clients-normal": (("idle", "events", FORWARD), "normal"),
+          "events-normal": (("normal", "events", "at-arrival"), "normal"),
+          "single-idle": (("idle", "single", "at-arrival"), "normal"),
+          "with-one-cpu": (("idle-last-cpu", "events", "at-arrival"), "idle-last-cpu")}
 #: A policy's scheduling class and CPUs (None: all): ``idle-last-cpu`` keeps the view's threads
 #: off the other CPUs, so that their caches stay the loop's.
 POLICIES = {"idle": (os.SCHED_IDLE, None), "normal": (os.SCHED_OTHER, None),
@@ -102,11 +112,11 @@ class ClientsProcess:
 
 
 def _live(env: dict, work: Path, port: int, namespaces: list[str], params: list[str], name: str,
-          executor: str = EXECUTOR) -> subprocess.Popen:
-    """The live node (``--namespace NAMESPACES --port PORT --executor EXECUTOR``) as ``python -m`` child, its
-    log ``work/NAME.log``."""
+          executor: str = EXECUTOR, forward: str = FORWARD) -> subprocess.Popen:
+    """The live node (``--namespace NAMESPACES --port PORT --executor EXECUTOR --forward FORWARD``) as
+    ``python -m`` child, its log ``work/NAME.log``."""
     return subprocess.Popen([sys.executable, "-m", "tank_bringup_scripts.live", "--namespace", *namespaces, "--port",
-                             str(port), "--executor", executor, "--ros-args", *params], env=env,
+                             str(port), "--executor", executor, "--forward", forward, "--ros-args", *params], env=env,
                             stdout=open(work / f"{name}.log", "w"), stderr=subprocess.STDOUT, start_new_session=True)
 
 
@@ -175,20 +185,44 @@ def _window(observer: HopObserver, pids: dict[str, int], seconds: float) -> dict
     idle = lambda t: t.idle + t.iowait  # noqa: E731
     machine = 100.0 * (1.0 - (idle(busy_after) - idle(busy_before)) /
                        (sum(busy_after) - sum(busy_before)))
+    cpu = {n: 100.0 * (cpu_after[n] - cpu_before[n]) / wall for n in pids}
     return {"samples": len(levels), "missed": len(missed), "latency_s": distribution(latencies),
             "level_to_estimate_s": distribution(to_estimate), "estimate_to_flow_s": distribution(to_flow),
-            "cpu_percent": {n: 100.0 * (cpu_after[n] - cpu_before[n]) / wall for n in pids},
-            "machine_busy_percent": machine, "load_before": load,
+            "cpu_percent": cpu, "machine_busy_percent": machine, "load_before": load,
+            "others_busy_percent": machine - sum(cpu.values()) / psutil.cpu_count(),
             HOPS: {"latency_s": latencies, "level_to_estimate_s": to_estimate, "estimate_to_flow_s": to_flow}}
 
 
 def _pooled(windows: list[dict]) -> dict:
-    """Per state: the distributions over all its windows' samples (the raw samples leave the windows)."""
+    """Per state: the distributions over all its windows' samples."""
     raw: dict[str, dict[str, list[float]]] = {}
     for w in windows:
-        for key, values in w.pop(HOPS).items():
+        for key, values in w[HOPS].items():
             raw.setdefault(w["state"], {}).setdefault(key, []).extend(values)
     return {state: {key: distribution(values) for key, values in hops.items()} for state, hops in raw.items()}
+
+
+def p99_intervals(windows: list[dict], states: tuple[str, ...], reference: str = "without",
+                  resamples: int = BOOTSTRAP, confidence: float = CONFIDENCE, seed: int = SEED) -> dict:
+    """Bootstrap intervals over the run's cycles (each cycle: one window of each of ``states``, in
+    order): the cycles are drawn with replacement, each state's latencies pooled over the drawn
+    cycles, and its p99 and its p99 minus ``reference``'s taken; the ``confidence`` interval of
+    each, by percentiles of ``resamples`` draws. Drawing whole cycles keeps what varies from window
+    to window (the machine's load) in the interval, and each state's windows with their neighbours."""
+    import numpy as np
+
+    cycles = [windows[i:i + len(states)] for i in range(0, len(windows) - len(states) + 1, len(states))]
+    samples = {s: [np.asarray(c[k][HOPS]["latency_s"]) for c in cycles] for k, s in enumerate(states)}
+    draws = np.random.default_rng(seed).integers(0, len(cycles), size=(resamples, len(cycles)))
+    p99 = {s: np.array([np.percentile(np.concatenate([samples[s][i] for i in d]), 99) for d in draws])
+           for s in states}
+    tail = 100.0 * (1.0 - confidence) / 2.0
+    interval = lambda v: [float(np.percentile(v, tail)), float(np.percentile(v, 100.0 - tail))]  # noqa: E731
+    out = {"cycles": len(cycles), "resamples": resamples, "confidence": confidence,
+           "p99_s": {s: interval(v) for s, v in p99.items()}}
+    if reference in states:
+        out["extra_p99_s"] = {s: interval(p99[s] - p99[reference]) for s in states if s != reference}
+    return out
 
 
 def latency_windows(work: Path, windows: tuple[str, ...] = DEFAULT_WINDOWS, seconds: float = WINDOW,
@@ -199,26 +233,28 @@ def latency_windows(work: Path, windows: tuple[str, ...] = DEFAULT_WINDOWS, seco
     stop when one no longer does, and get their window's scheduling policy. Each state's
     distributions are pooled over its windows (``pooled``); ``extra_p99_s`` compares those."""
     env = ros_env(DOMAIN)
+    started = time.monotonic()
     params = ["--params-file", str(params_file(work, LATENCY_SAMPLE_TIME))]
     observer = HopObserver(DOMAIN)
     processes = {name: start_node(module, params, env, work / f"{name}.log") for name, module in NODE_MODULES.items()}
-    live = clients = live_executor = None
-    out = {"sample_time_s": LATENCY_SAMPLE_TIME, "window_s": seconds, "windows": [], "client_messages": []}
+    live = clients = live_kind = None
+    out = {"sample_time_s": LATENCY_SAMPLE_TIME, "window_s": seconds, "states": list(windows), "windows": [],
+           "client_messages": []}
     try:
         observer.spin_for(5.0)
         for label in windows * repeat:
             live_state, clients_policy = STATES[label]
-            live_policy, executor = live_state or (None, None)
-            if clients is not None and (clients_policy is None or executor != live_executor):
+            live_policy, *kind = live_state or (None, None, None)
+            if clients is not None and (clients_policy is None or kind != live_kind):
                 out["client_messages"].append(clients.stop())
                 clients = None
-            if live is not None and executor != live_executor:
+            if live is not None and kind != live_kind:
                 stop_nodes([live])
                 live = None
-            if live is None and executor is not None:
-                live = _live(env, work, PORT, ["/tank"], params, "live", executor)
+            if live is None and live_policy is not None:
+                live = _live(env, work, PORT, ["/tank"], params, "live", *kind)
                 _wait_ready(live, work / "live.log")
-            live_executor = executor
+            live_kind = kind
             if clients is None and clients_policy is not None:
                 clients = ClientsProcess(env, f"ws://127.0.0.1:{PORT}", CLIENTS)
             if live is not None:
@@ -239,10 +275,15 @@ def latency_windows(work: Path, windows: tuple[str, ...] = DEFAULT_WINDOWS, seco
             clients.process.wait()
         stop_nodes([*processes.values(), *([live] if live is not None else [])])
         observer.close()
+    out["wall_s"] = time.monotonic() - started
     out["pooled"] = _pooled(out["windows"])
     p99 = {state: hops["latency_s"]["p99"] for state, hops in out["pooled"].items()}
     if "without" in p99:
         out["extra_p99_s"] = {k: v - p99["without"] for k, v in p99.items() if k != "without"}
+    out["intervals"] = p99_intervals(out["windows"], windows)
+    for w in out["windows"]:  # the raw samples leave the windows
+        w["p99_s"] = w["latency_s"]["p99"]
+        del w[HOPS]
     return out
 
 
@@ -326,24 +367,32 @@ def markdown_lines(live: dict) -> list[str]:
     hop = lambda d: f"{d['median'] * 1e3:.2f} / {d['p99'] * 1e3:.2f}"  # noqa: E731
     lines = ["## Live server", ""]
     for k, lat in enumerate(live.get("latency_runs", []), 1):
-        loads = ", ".join(f"{w['load_before']:.1f}" for w in lat["windows"])
-        order = " ".join(w["state"] for w in lat["windows"])
-        lines += [f"Run {k}: real time, T_s = {lat['sample_time_s']} s, {len(lat['windows'])} windows of "
-                  f"{lat['window_s']:g} s in one run of the stack ({order}; load average before each: {loads}), "
-                  "each state pooled over its windows:", "",
-                  "| state | samples | missed | latency median / p99 / max [ms] | level -> estimate median / p99 | "
-                  "estimate -> flow median / p99 | CPU % (plant, estimator, controller, live, clients) | "
-                  "p99 - without [ms] |", "|---|---|---|---|---|---|---|---|"]
+        windows, intervals = lat["windows"], lat["intervals"]
+        loads = [w["load_before"] for w in windows]
+        others = [w["others_busy_percent"] for w in windows]
+        order = " ".join(lat["states"])
+        lines += [f"Run {k}: real time, T_s = {lat['sample_time_s']} s, {intervals['cycles']} cycles of ({order}), "
+                  f"{lat['window_s']:g} s a window, in one run of the stack ({lat['wall_s'] / 60:.1f} min); load "
+                  f"average before the windows {min(loads):.1f}-{max(loads):.1f}, the machine busy with other "
+                  f"processes than the bench's {min(others):.0f}-{max(others):.0f} % (mean "
+                  f"{sum(others) / len(others):.0f} %); each state pooled over its windows, intervals "
+                  f"{intervals['confidence']:.0%} by a bootstrap of the cycles:", "",
+                  "| state | samples | missed | latency median / p99 / max [ms] | p99 interval | window p99s min-max | "
+                  "level -> estimate median / p99 | estimate -> flow median / p99 | "
+                  "CPU % (plant, estimator, controller, live, clients) | p99 - without [ms] (interval) |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for state, pooled in lat["pooled"].items():
-            windows = [w for w in lat["windows"] if w["state"] == state]
-            cpu = {n: sum(w["cpu_percent"][n] for w in windows) / len(windows) for n in windows[0]["cpu_percent"]}
-            extra = lat.get("extra_p99_s", {}).get(state)
-            lines.append(f"| {state} | {sum(w['samples'] for w in windows)} | {sum(w['missed'] for w in windows)} | "
-                         f"{ms(pooled['latency_s'])} | {hop(pooled['level_to_estimate_s'])} | "
-                         f"{hop(pooled['estimate_to_flow_s'])} | "
+            own = [w for w in windows if w["state"] == state]
+            cpu = {n: sum(w["cpu_percent"][n] for w in own) / len(own) for n in own[0]["cpu_percent"]}
+            extra, extra_interval = lat.get("extra_p99_s", {}).get(state), intervals.get("extra_p99_s", {}).get(state)
+            span = lambda v: f"{v[0] * 1e3:.2f} to {v[1] * 1e3:.2f}"  # noqa: E731
+            lines.append(f"| {state} | {sum(w['samples'] for w in own)} | {sum(w['missed'] for w in own)} | "
+                         f"{ms(pooled['latency_s'])} | {span(intervals['p99_s'][state])} | "
+                         f"{min(w['p99_s'] for w in own) * 1e3:.2f}-{max(w['p99_s'] for w in own) * 1e3:.2f} | "
+                         f"{hop(pooled['level_to_estimate_s'])} | {hop(pooled['estimate_to_flow_s'])} | "
                          + ", ".join(f"{cpu[n]:.1f}" if n in cpu else "-" for n in
                                      ("plant", "estimator", "controller", "live", "clients"))
-                         + f" | {'' if extra is None else f'{extra * 1e3:+.2f}'} |")
+                         + " | " + ("" if extra is None else f"{extra * 1e3:+.2f} ({span(extra_interval)})") + " |")
         lines.append("")
     if "cpu_one_tank" in live or "cpu_fleet" in live:
         lines += ["| live process CPU, T_s = 2 s, 3 clients | % of one core |", "|---|---|"]
