@@ -32,6 +32,11 @@ from tank_plant.ros.runner import EXECUTORS
 WINDOW, REPEAT = 25.0, 11
 #: Resamples of the cycles for the interval of a p99 difference, its level, and the generator's seed.
 BOOTSTRAP, CONFIDENCE, SEED = 2000, 0.95, 20
+#: A cycle is quiet when in none of its windows the processes other than the bench's took more
+#: than this of the machine [%]: the comparison is made over the quiet cycles (and shown over
+#: all), so that a neighbour's burst, which falls on whichever state is running, is not counted
+#: as the view's cost.
+QUIET_OTHERS = 5.0
 #: The key of a window's raw samples, until they are pooled.
 HOPS = "_samples"
 CLIENTS = 3
@@ -225,6 +230,17 @@ def p99_intervals(windows: list[dict], states: tuple[str, ...], reference: str =
     return out
 
 
+def _compared(windows: list[dict], states: tuple[str, ...]) -> dict:
+    """Over ``windows`` (whole cycles of ``states``): each state's pooled distributions, its p99
+    minus without's, and their bootstrap intervals."""
+    pooled = _pooled(windows)
+    p99 = {state: hops["latency_s"]["p99"] for state, hops in pooled.items()}
+    out = {"pooled": pooled, "intervals": p99_intervals(windows, states)}
+    if "without" in p99:
+        out["extra_p99_s"] = {k: v - p99["without"] for k, v in p99.items() if k != "without"}
+    return out
+
+
 def latency_windows(work: Path, windows: tuple[str, ...] = DEFAULT_WINDOWS, seconds: float = WINDOW,
                     repeat: int = REPEAT) -> dict:
     """The loop at T_s = LATENCY_SAMPLE_TIME in real time, one stack through ``windows`` (keys of
@@ -276,11 +292,11 @@ def latency_windows(work: Path, windows: tuple[str, ...] = DEFAULT_WINDOWS, seco
         stop_nodes([*processes.values(), *([live] if live is not None else [])])
         observer.close()
     out["wall_s"] = time.monotonic() - started
-    out["pooled"] = _pooled(out["windows"])
-    p99 = {state: hops["latency_s"]["p99"] for state, hops in out["pooled"].items()}
-    if "without" in p99:
-        out["extra_p99_s"] = {k: v - p99["without"] for k, v in p99.items() if k != "without"}
-    out["intervals"] = p99_intervals(out["windows"], windows)
+    out |= _compared(out["windows"], windows)
+    cycles = [out["windows"][i:i + len(windows)] for i in range(0, len(out["windows"]), len(windows))]
+    quiet = [c for c in cycles if max(w["others_busy_percent"] for w in c) <= QUIET_OTHERS]
+    out["quiet"] = {"others_limit_percent": QUIET_OTHERS, "cycles": len(quiet),
+                    **(_compared([w for c in quiet for w in c], windows) if quiet else {})}
     for w in out["windows"]:  # the raw samples leave the windows
         w["p99_s"] = w["latency_s"]["p99"]
         del w[HOPS]
@@ -365,6 +381,7 @@ def run(results: dict | None = None, fleet_tanks: int = FLEET_RSS_TANKS, windows
 def markdown_lines(live: dict) -> list[str]:
     ms = lambda d: f"{d['median'] * 1e3:.2f} / {d['p99'] * 1e3:.2f} / {d['max'] * 1e3:.2f}"  # noqa: E731
     hop = lambda d: f"{d['median'] * 1e3:.2f} / {d['p99'] * 1e3:.2f}"  # noqa: E731
+    span = lambda v: f"{v[0] * 1e3:.2f} to {v[1] * 1e3:.2f}"  # noqa: E731
     lines = ["## Live server", ""]
     for k, lat in enumerate(live.get("latency_runs", []), 1):
         windows, intervals = lat["windows"], lat["intervals"]
@@ -385,7 +402,6 @@ def markdown_lines(live: dict) -> list[str]:
             own = [w for w in windows if w["state"] == state]
             cpu = {n: sum(w["cpu_percent"][n] for w in own) / len(own) for n in own[0]["cpu_percent"]}
             extra, extra_interval = lat.get("extra_p99_s", {}).get(state), intervals.get("extra_p99_s", {}).get(state)
-            span = lambda v: f"{v[0] * 1e3:.2f} to {v[1] * 1e3:.2f}"  # noqa: E731
             lines.append(f"| {state} | {sum(w['samples'] for w in own)} | {sum(w['missed'] for w in own)} | "
                          f"{ms(pooled['latency_s'])} | {span(intervals['p99_s'][state])} | "
                          f"{min(w['p99_s'] for w in own) * 1e3:.2f}-{max(w['p99_s'] for w in own) * 1e3:.2f} | "
@@ -393,7 +409,14 @@ def markdown_lines(live: dict) -> list[str]:
                          + ", ".join(f"{cpu[n]:.1f}" if n in cpu else "-" for n in
                                      ("plant", "estimator", "controller", "live", "clients"))
                          + " | " + ("" if extra is None else f"{extra * 1e3:+.2f} ({span(extra_interval)})") + " |")
-        lines.append("")
+        quiet = lat["quiet"]
+        lines += ["", f"Over the quiet cycles (others at most {quiet['others_limit_percent']:g} % of the machine in "
+                      f"each window): {quiet['cycles']} of {intervals['cycles']}" + "".join(
+                          f"; {state} p99 {quiet['pooled'][state]['latency_s']['p99'] * 1e3:.2f} ms"
+                          + (f", - without {extra * 1e3:+.2f} ms ({span(quiet['intervals']['extra_p99_s'][state])})"
+                             if state != "without" else "")
+                          for state, extra in [("without", None), *quiet.get("extra_p99_s", {}).items()]
+                          if state in quiet.get("pooled", {})) + ".", ""]
     if "cpu_one_tank" in live or "cpu_fleet" in live:
         lines += ["| live process CPU, T_s = 2 s, 3 clients | % of one core |", "|---|---|"]
         lines += [f"| 1 tank | {live['cpu_one_tank']['cpu_percent']:.1f} |"] if "cpu_one_tank" in live else []
