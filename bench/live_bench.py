@@ -386,7 +386,7 @@ def markdown_lines(live: dict) -> list[str]:
     for k, lat in enumerate(live.get("latency_runs", []), 1):
         windows, intervals = lat["windows"], lat["intervals"]
         loads = [w["load_before"] for w in windows]
-        others = [w["others_busy_percent"] for w in windows]
+        others = [max(w["others_busy_percent"], 0.0) for w in windows]  # below 0: the two counts' jitter
         order = " ".join(lat["states"])
         lines += [f"Run {k}: real time, T_s = {lat['sample_time_s']} s, {intervals['cycles']} cycles of ({order}), "
                   f"{lat['window_s']:g} s a window, in one run of the stack ({lat['wall_s'] / 60:.1f} min); load "
