@@ -3,8 +3,8 @@
 * runs per second of a campaign (NMPC, paper scenario, the robustness spread) with 1 and with
   2 embedded workers, the same runs; the scaling 2 workers / 1 worker (target >= 1.8 on 2 cores);
 * one paper-scenario run inside a 1-worker campaign (end to end: its elapsed time / runs) against
-  a bare ``run_closed_loop`` in one process, solvers built per run as ``simulate`` does (target
-  <= 1.1);
+  a bare ``run_closed_loop`` of the same inputs in one process (the campaign's first BARE_RUNS
+  runs, their mean), solvers built per run as ``simulate`` does (target <= 1.1);
 * the machine's own ceiling for that scaling, without Dask: the same bare loop (solvers built
   once) in one process, then in two processes at once; 2 x (time alone) / (time of the slower
   of the two). A campaign cannot scale better than two independent processes do.
@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -31,6 +30,8 @@ plant: {{k_v: {{uniform: [-20, 20]}}, R2: {{uniform: [-10, 10]}}}}
 noise: {{uniform: [0.0, 0.005]}}
 """
 OUT = Path(__file__).resolve().parent
+#: The campaign's first runs that are run bare, for the cost of a run without Dask.
+BARE_RUNS = 40
 
 
 def campaign_timing(runs: int, workers: int, root: Path) -> dict:
@@ -45,19 +46,19 @@ def campaign_timing(runs: int, workers: int, root: Path) -> dict:
     return json.loads((out / "timing.json").read_text())
 
 
-def bare_run_seconds(repeats: int) -> float:
-    """Median wall time [s] of ``run_closed_loop`` (NMPC, paper), solvers built per run."""
-    from tank_bringup_scripts.campaign_runner import configuration
-    from tank_bringup_scripts.closed_loop import run_closed_loop
+def bare_run_seconds(spec: Path, count: int) -> float:
+    """Mean wall time [s] of ``run_closed_loop`` over the campaign's first ``count`` runs (the
+    same inputs: plant, noise, seed), one after the other in this process, solvers built per
+    run as ``simulate`` builds them: the same work as the campaign's runs, without Dask."""
+    from tank_bringup_scripts.campaign_runner import closed_loop
+    from tank_bringup_scripts.campaign_spec import load_spec
 
-    config = configuration("paper")
-    run_closed_loop("nmpc", config.scenario, config.params, config.settings, config.tuning)  # the compiled cache warm
-    times = []
-    for _ in range(repeats):
-        started = time.perf_counter()
-        run_closed_loop("nmpc", config.scenario, config.params, config.settings, config.tuning)
-        times.append(time.perf_counter() - started)
-    return statistics.median(times)
+    runs = load_spec(spec).expand()[:count]
+    closed_loop(runs[0], reuse_solvers=False)  # the compiled cache warm
+    started = time.perf_counter()
+    for run in runs:
+        closed_loop(run, reuse_solvers=False)
+    return (time.perf_counter() - started) / len(runs)
 
 
 def bare_loop_seconds(repeats: int) -> float:
@@ -90,7 +91,7 @@ def measure(runs: int) -> dict:
     with tempfile.TemporaryDirectory() as directory:
         root = Path(directory)
         one, two = campaign_timing(runs, 1, root), campaign_timing(runs, 2, root)
-    bare = bare_run_seconds(20)
+        bare = bare_run_seconds(root / f"spec{runs}.yaml", BARE_RUNS)
     machine = machine_scaling(40)
     per_run = one["elapsed_s"] / one["runs"]
     return {"runs": runs, "one_worker": one, "two_workers": two, "machine": machine,
@@ -107,7 +108,7 @@ def markdown(result: dict) -> str:
         ("the machine's ceiling: the bare loop alone / two processes at once, no Dask",
          f"{1e3 * machine['alone_s']:.0f} / {1e3 * max(machine['two_at_once_s']):.0f} ms a run: "
          f"{machine['scaling']:.2f}x", "(reported)"),
-        ("one run in a 1-worker campaign / bare run_closed_loop",
+        ("one run in a 1-worker campaign / bare run_closed_loop of the same inputs",
          f"{1e3 * result['campaign_run_s']:.0f} / {1e3 * result['bare_run_s']:.0f} ms = "
          f"{result['campaign_over_bare']:.2f}x", "≤ 1.1x " + ("✔" if result["campaign_over_bare"] <= 1.1 else "✘")),
     ]
