@@ -81,8 +81,9 @@ TANKS_PER_PROCESS = 50
 #: Wall seconds the steady window lasts by default, and the warm-up before it.
 DEFAULT_DURATION = 60.0
 DEFAULT_WARMUP = 10.0
-#: Wall seconds allowed until every tank has published its first flow.
-STARTUP_TIMEOUT = 300.0
+#: Wall seconds allowed until every tank has published its first flow (1 000 tanks in two
+#: children took 455 s on this 2-core machine: the start-up grows with K squared, docs/fleet.md).
+STARTUP_TIMEOUT = 660.0
 #: Wall seconds from the stop request until every child is gone (SIGKILL for the rest), plus
 #: STOP_TIME_PER_TANK for each tank of the largest child (100 tanks in one child took 7 s).
 STOP_TIMEOUT = 10.0
