@@ -129,6 +129,9 @@ def main(argv: list[str] | None = None) -> int:
     count = len(done)
     try:
         count = execute(client, todo, directory, size, len(runs), len(done))
+        # a cluster's workers may join after the first one (--scheduler waits for one): the
+        # throughput is per worker that was there at the end
+        workers = max(workers, len(client.scheduler_info()["workers"]))
     except KeyboardInterrupt:
         count = len(directory.done())
         print(f"campaign: interrupted; {count} of {len(runs)} runs kept in {args.out} (--resume continues)",
