@@ -28,7 +28,10 @@ from tank_bringup_scripts.campaign_spec import CampaignError, Run, load_spec
 
 #: A task holds at most this many runs, and at least one; by default the runs to do are cut into
 #: about BATCHES_PER_WORKER tasks per worker (a killed campaign loses at most its running tasks).
-MAX_BATCH, BATCHES_PER_WORKER = 25, 8
+#: At the end one worker may still run its last task while the others have none left: with 8
+#: tasks per worker (25 runs, 3.5 s) that idle tail took 2-8 % of 2 workers' time in 400 runs;
+#: a task costs Dask a few ms, a run 0.13 s.
+MAX_BATCH, BATCHES_PER_WORKER = 25, 32
 #: Longest wait [s] for a scheduler to answer, and for its first worker.
 CONNECT_TIMEOUT = 10.0
 
